@@ -1,0 +1,1 @@
+"""The edge server: gRPC offloading, pair coordination, batched policies, admin API, store."""

@@ -1,0 +1,1 @@
+"""PyBullet warehouse world of one UGV pair: robots, cargo box, LiDAR, world service."""

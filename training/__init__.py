@@ -1,0 +1,1 @@
+"""Gymnasium environments, rewards, two-phase PPO training, evaluation, sweeps and plots."""

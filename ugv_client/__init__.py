@@ -1,0 +1,1 @@
+"""The on-board stack of one UGV: Robot interface, PointNet++ encoder, client loop."""

@@ -1,0 +1,273 @@
+"""The one settings model: every default of DESIGN.md lives here once.
+
+Precedence (highest first): explicit overrides (CLI flags, ``--set a.b=c``), ``UGVEDGE_*``
+environment variables (nested with ``__``, e.g. ``UGVEDGE_CHANNEL__MODE=rayleigh``), a TOML or
+YAML file (``--config PATH`` or ``UGVEDGE_CONFIG``), then the defaults below.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+    YamlConfigSettingsSource,
+)
+
+ROLES: tuple[str, str] = ("front", "rear")
+
+
+class LidarPreset(BaseModel):
+    """A ring LiDAR resolution: ``channels`` elevation rings x ``columns`` azimuth steps."""
+
+    channels: int = Field(gt=0)
+    columns: int = Field(gt=0)
+
+    @property
+    def rays(self) -> int:
+        return self.channels * self.columns
+
+
+class SimSettings(BaseModel):
+    """Physics, time, robots, cargo and LiDAR (DESIGN.md sections 3 and 4)."""
+
+    slot_s: float = Field(0.1, gt=0, description="control slot length (10 Hz)")
+    physics_hz: int = Field(240, gt=0, description="PyBullet fixed time step rate")
+    max_slots: int = Field(600, gt=0, description="episode limit in slots (60 s)")
+    # Robot (Jackal-class) hardware limits and the safer commanded limits we use.
+    hw_v_max_mps: float = 2.0
+    hw_w_max_radps: float = 2.0
+    v_front_mps: float = Field(0.5, description="constant forward speed of the front UGV")
+    v_max_mps: float = Field(1.0, gt=0, description="commanded linear speed limit")
+    w_max_radps: float = Field(1.0, gt=0, description="commanded angular speed limit")
+    hinge_limit_deg: float = 30.0
+    box_size_m: tuple[float, float, float] = (0.60, 0.40, 0.30)
+    box_mass_kg: float = 4.0
+    # LiDAR
+    lidar_preset: str = "paper"
+    lidar_presets: dict[str, LidarPreset] = Field(
+        default_factory=lambda: {
+            "paper": LidarPreset(channels=16, columns=1250),  # 20,000 rays, the paper's scale
+            "medium": LidarPreset(channels=16, columns=512),  # 8,192 rays
+            "light": LidarPreset(channels=16, columns=256),  # 4,096 rays
+            "tiny": LidarPreset(channels=8, columns=128),  # 1,024 rays, tests only
+        }
+    )
+    lidar_vfov_deg: float = Field(15.0, description="elevation spans +-this angle")
+    lidar_min_range_m: float = 0.3
+    lidar_max_range_m: float = 30.0
+    lidar_threads: int = Field(0, description="rayTestBatch numThreads; 0 = all cores")
+    shm_key_base: int = Field(12347, description="PyBullet shared-memory key of pair 0")
+
+    @property
+    def physics_steps_per_slot(self) -> int:
+        return round(self.slot_s * self.physics_hz)
+
+    def preset(self, name: str | None = None) -> LidarPreset:
+        key = name or self.lidar_preset
+        if key not in self.lidar_presets:
+            raise ValueError(f"unknown LiDAR preset {key!r}; known: {sorted(self.lidar_presets)}")
+        return self.lidar_presets[key]
+
+
+class SeedSettings(BaseModel):
+    """Disjoint seed ranges [start, stop) for training, validation and evaluation."""
+
+    train: tuple[int, int] = (0, 100_000)
+    validation: tuple[int, int] = (100_000, 101_000)
+    evaluation: tuple[int, int] = (200_000, 201_000)
+
+    @model_validator(mode="after")
+    def _disjoint(self) -> SeedSettings:
+        spans = sorted([self.train, self.validation, self.evaluation])
+        for (a0, a1), (b0, _b1) in zip(spans, spans[1:], strict=False):
+            if a0 >= a1 or a1 > b0:
+                raise ValueError(f"seed ranges must be non-empty and disjoint: {spans}")
+        return self
+
+    def range(self, split: Literal["train", "validation", "evaluation"]) -> range:
+        lo, hi = getattr(self, split)
+        return range(lo, hi)
+
+
+class ChannelSettings(BaseModel):
+    """Uplink model r = B log2(1 + p g / N0), T_up = bits / r (DESIGN.md section 6)."""
+
+    mode: Literal["levels", "rayleigh"] = "levels"
+    bandwidth_hz: float = Field(200e3, gt=0, description="B per UGV")
+    power_w: float = Field(0.1, gt=0, description="transmit power p")
+    noise_w: float = Field(1e-3, gt=0, description="noise power N0")
+    levels_db: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
+    alpha: float = Field(3.0, description="path-loss exponent (rayleigh mode)")
+    access_point_xy: tuple[float, float] = (0.0, 0.0)
+    min_distance_m: float = Field(1.0, gt=0, description="d is clipped below this (rayleigh mode)")
+    loss_prob: float = Field(0.0, ge=0.0, le=1.0, description="uplink frame loss probability")
+    seed: int = 0
+
+
+class CodecSettings(BaseModel):
+    """Latent size, k range and payload format (DESIGN.md section 5)."""
+
+    latent_dim: int = 128
+    k_min: int = 1
+    k_max: int = 127
+    k_initial: int = 127
+    codec: Literal["lsa", "prefix"] = "lsa"
+    dtype: Literal["float32", "float16"] = "float32"
+
+
+class RewardSettings(BaseModel):
+    """Weights of the paper's r1, r2, r3 (costs) and the misalignment threshold phi_T."""
+
+    w1: float = 1.0
+    w2: float = 0.5
+    w3: float = 1.0
+    w4: float = 1.0
+    w5: float = 1.0
+    w6: float = 0.8
+    w7: float = 0.2
+    phi_t_deg: float = 15.0
+
+
+class ServiceSettings(BaseModel):
+    """Ports and hosts of the processes (DESIGN.md section 10)."""
+
+    host: str = "127.0.0.1"
+    edge_port: int = 50051
+    proxy_port: int = 50052
+    world_port: int = 50053
+    admin_port: int = 8000
+    edge_host: str = "127.0.0.1"
+    proxy_host: str = "127.0.0.1"
+    world_host: str = "127.0.0.1"
+    max_message_bytes: int = Field(
+        4 * 1024 * 1024, description="gRPC send/receive limit (a 20k-point scan is 240 KB)"
+    )
+
+
+class EdgeSettings(BaseModel):
+    """Edge server behaviour (DESIGN.md section 7)."""
+
+    slot_deadline_s: float = Field(0.5, gt=0, description="process a half-filled slot after this")
+    batch_window_ms: float = Field(2.0, ge=0, description="micro-batching window for inference")
+    default_strategy: str = "drl"
+    greedy_threshold_db: float = Field(0.0, description="greedy: full k above, k_min below")
+    admin_token: str | None = Field(None, description="bearer token for admin mutations")
+    torch_threads: int = 1
+
+
+class PathSettings(BaseModel):
+    """Where artifacts, stored stats and run outputs live."""
+
+    models_dir: Path = Path("models")
+    db_path: Path = Path("ugvedge.sqlite3")
+    runs_dir: Path = Path("runs")
+    docs_dir: Path = Path("docs")
+
+
+class Settings(BaseSettings):
+    """Every tunable of ugvedge, grouped by the part of the system it belongs to."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="UGVEDGE_",
+        env_nested_delimiter="__",
+        extra="forbid",
+    )
+
+    sim: SimSettings = Field(default_factory=SimSettings)
+    seeds: SeedSettings = Field(default_factory=SeedSettings)
+    channel: ChannelSettings = Field(default_factory=ChannelSettings)
+    codec: CodecSettings = Field(default_factory=CodecSettings)
+    reward: RewardSettings = Field(default_factory=RewardSettings)
+    service: ServiceSettings = Field(default_factory=ServiceSettings)
+    edge: EdgeSettings = Field(default_factory=EdgeSettings)
+    paths: PathSettings = Field(default_factory=PathSettings)
+    log_level: str = "INFO"
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        path = _CONFIG_FILE_OVERRIDE or os.environ.get("UGVEDGE_CONFIG")
+        if path:
+            p = Path(path)
+            if not p.is_file():
+                raise FileNotFoundError(f"config file not found: {p}")
+            if p.suffix == ".toml":
+                sources.append(TomlConfigSettingsSource(settings_cls, toml_file=p))
+            elif p.suffix in (".yaml", ".yml"):
+                sources.append(YamlConfigSettingsSource(settings_cls, yaml_file=p))
+            else:
+                raise ValueError(f"config file must be .toml, .yaml or .yml: {p}")
+        return tuple(sources)
+
+
+_CONFIG_FILE_OVERRIDE: str | None = None
+
+
+def parse_assignments(assignments: list[str]) -> dict[str, Any]:
+    """Turn ``["channel.mode=rayleigh", "sim.max_slots=100"]`` into a nested dict."""
+    out: dict[str, Any] = {}
+    for item in assignments:
+        if "=" not in item:
+            raise ValueError(f"expected KEY=VALUE with a dotted key, got {item!r}")
+        key, value = item.split("=", 1)
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise ValueError(f"empty key in {item!r}")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"conflicting assignment for {key!r}")
+        node[parts[-1]] = _coerce(value.strip())
+    return out
+
+
+def _coerce(value: str) -> Any:
+    """Parse a CLI value as JSON when it looks like JSON, else keep it a string."""
+    import json
+
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value
+
+
+def _deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(merged.get(k), dict):
+            merged[k] = _deep_merge(merged[k], v)
+        else:
+            merged[k] = v
+    return merged
+
+
+def load_settings(
+    config_file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> Settings:
+    """Build the effective settings: defaults < file < env < overrides."""
+    global _CONFIG_FILE_OVERRIDE
+    _CONFIG_FILE_OVERRIDE = str(config_file) if config_file else None
+    try:
+        base = Settings()
+        if not overrides:
+            return base
+        merged = _deep_merge(base.model_dump(), overrides)
+        return Settings.model_validate(merged)
+    finally:
+        _CONFIG_FILE_OVERRIDE = None

@@ -1,0 +1,1 @@
+"""Generated protobuf and gRPC code (scripts/gen_protos.sh); do not edit by hand."""

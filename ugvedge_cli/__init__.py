@@ -1,0 +1,1 @@
+"""The `ugvedge` command line: imports everything, imported by nothing."""

@@ -1,0 +1,66 @@
+"""Helpers every subcommand shares: effective settings, JSON output, clean CLI errors."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+import typer
+
+from ugvedge.config import Settings, load_settings
+
+
+def settings_from(ctx: typer.Context, **overrides: Any) -> Settings:
+    """Effective settings of this invocation, with a command's own flags merged on top.
+
+    ``overrides`` is a nested dict fragment (e.g. ``service={"edge_port": 50061}``); ``None``
+    values are dropped so that unset flags keep the configured value.
+    """
+    root = ctx.find_root()
+    obj = root.obj or {}
+    merged: dict[str, Any] = _clean(dict(obj.get("overrides", {})))
+    for section, values in overrides.items():
+        if isinstance(values, dict):
+            vals = {k: v for k, v in values.items() if v is not None}
+            if vals:
+                merged.setdefault(section, {}).update(vals)
+        elif values is not None:
+            merged[section] = values
+    try:
+        return load_settings(obj.get("config_file"), merged)
+    except (ValueError, FileNotFoundError) as exc:
+        fail(f"invalid configuration: {exc}")
+
+
+def _clean(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (_clean(v) if isinstance(v, dict) else v) for k, v in d.items()}
+
+
+def write_json(result: Any, path: str | None) -> None:
+    """Write ``result`` as JSON to ``path`` (``-`` = stdout); do nothing when ``path`` is None."""
+    if path is None:
+        return
+    text = json.dumps(result, indent=2, sort_keys=False, default=_default)
+    if path == "-":
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+    else:
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text + "\n")
+
+
+def _default(o: Any) -> Any:
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    """Print a clear error to stderr and exit with ``code``."""
+    typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
+    raise typer.Exit(code)
