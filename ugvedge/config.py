@@ -46,9 +46,29 @@ class SimSettings(BaseModel):
     v_front_mps: float = Field(0.5, description="constant forward speed of the front UGV")
     v_max_mps: float = Field(1.0, gt=0, description="commanded linear speed limit")
     w_max_radps: float = Field(1.0, gt=0, description="commanded angular speed limit")
+    goal_distance_scale_m: float = Field(
+        20.0, gt=0, description="observation: goal distance / this, clipped to [0, 1]"
+    )
     hinge_limit_deg: float = 30.0
     box_size_m: tuple[float, float, float] = (0.60, 0.40, 0.30)
     box_mass_kg: float = 4.0
+    # Drive model (simulator/robot.py): current-limited DC-motor force per side + tyre grip
+    drive_gain_n_per_mps: float = Field(425.0, gt=0, description="force per m/s speed error")
+    drive_yaw_gain_nm_per_radps: float = Field(60.0, gt=0, description="yaw torque per rad/s")
+    drive_force_max_n: float = Field(80.0, gt=0, description="traction limit, both sides")
+    track_width_m: float = 0.37
+    accel_max_mps2: float = Field(1.0, gt=0, description="motor driver setpoint ramp")
+    yaw_accel_max_radps2: float = Field(4.0, gt=0, description="motor driver setpoint ramp")
+    lateral_grip_mu: float = Field(0.6, gt=0, description="tyre lateral friction coefficient")
+    plate_friction: float = Field(0.7, gt=0, description="rubber pad on cardboard (x box's 1.0)")
+    box_friction: float = 1.0
+    floor_friction: float = 0.5
+    hinge_damping_nms: float = Field(1.0, ge=0, description="passive plate hinge damping")
+    clamp_preload_mps: float = Field(0.2, ge=0, description="rear push margin (reset, expert)")
+    solver_iterations: int = Field(50, gt=0)
+    # Warehouse layout (simulator/layout.py)
+    zone_size_m: float = Field(1.2, gt=0, description="square loading zone side")
+    route_length_m: tuple[float, float] = (8.0, 20.0)
     # LiDAR
     lidar_preset: str = "paper"
     lidar_presets: dict[str, LidarPreset] = Field(
@@ -149,6 +169,14 @@ class ServiceSettings(BaseModel):
     max_message_bytes: int = Field(
         4 * 1024 * 1024, description="gRPC send/receive limit (a 20k-point scan is 240 KB)"
     )
+    world_slot_deadline_s: float = Field(
+        1.0, gt=0, description="world: advance a slot this long after its first Drive"
+    )
+    world_status_max_wait_s: float = Field(
+        30.0, gt=0, description="world: longest a Status(wait_for_slot) call blocks"
+    )
+    keepalive_time_s: float = Field(20.0, gt=0, description="gRPC keepalive ping interval")
+    keepalive_timeout_s: float = Field(10.0, gt=0, description="gRPC keepalive ack timeout")
 
 
 class EdgeSettings(BaseModel):
@@ -160,6 +188,55 @@ class EdgeSettings(BaseModel):
     greedy_threshold_db: float = Field(0.0, description="greedy: full k above, k_min below")
     admin_token: str | None = Field(None, description="bearer token for admin mutations")
     torch_threads: int = 1
+    batched: bool = Field(True, description="one forward per policy per batch (False: per slot)")
+    max_batch: int = Field(1024, gt=0, description="most slots in one inference batch")
+    strategy_seed: int = Field(0, description="seed of the `random` k strategy")
+    policy_artifacts: dict[str, str] = Field(
+        default_factory=lambda: {"pi1": "pi1", "pi2": "pi2", "pi3": "pi3"},
+        description="artifact names of the served PPO policies in models/manifest.json",
+    )
+    codec_artifact: str = Field(
+        "codec_{codec}_{role}", description="artifact name of a role's codec basis (template)"
+    )
+    stats_bucket_s: float = Field(60.0, gt=0, description="time bucket of stored slot stats")
+    store_flush_s: float = Field(0.5, gt=0, description="store writer flush interval")
+    shutdown_grace_s: float = Field(2.0, ge=0, description="drain time on graceful shutdown")
+    latency_samples: int = Field(200_000, gt=0, description="slot latencies kept for /v1/latency")
+    max_pending_downlinks: int = Field(64, gt=0, description="per stream, before it is dropped")
+
+
+class SetAbstractionSpec(BaseModel):
+    """One PointNet++ set-abstraction layer: FPS to ``npoint`` centres, ball of ``radius_m``."""
+
+    npoint: int = Field(gt=0)
+    radius_m: float = Field(gt=0)
+    nsample: int = Field(gt=0)
+    mlp: tuple[int, ...] = Field(min_length=1)
+
+
+class EncoderSettings(BaseModel):
+    """On-board PointNet++ encoder (DESIGN.md section 5): scan preprocessing and architecture.
+
+    Preprocessing is deterministic and independent of point order (ugv_client/scan_preprocess.py).
+    The architecture fields are the defaults of a *new* network; a trained checkpoint carries its
+    own copy of both and is loaded with those.
+    """
+
+    range_min_m: float = Field(0.3, ge=0, description="crop: drop points nearer than this")
+    range_max_m: float = Field(20.0, gt=0, description="crop: drop points farther than this")
+    z_min_m: float | None = Field(None, description="crop: drop points below (robot frame)")
+    z_max_m: float | None = Field(None, description="crop: drop points above (robot frame)")
+    voxel_size_m: float = Field(0.15, ge=0.001, description="voxel-centroid grid edge")
+    max_points: int = Field(4096, gt=0, description="cap on voxels kept (canonical order)")
+    sa_layers: tuple[SetAbstractionSpec, ...] = (
+        SetAbstractionSpec(npoint=512, radius_m=0.8, nsample=32, mlp=(32, 32, 64)),
+        SetAbstractionSpec(npoint=128, radius_m=2.0, nsample=32, mlp=(64, 64, 128)),
+    )
+    global_mlp: tuple[int, ...] = (128, 256)
+    head_hidden: tuple[int, ...] = (256,)
+    coord_scale_m: float = Field(10.0, gt=0, description="absolute coordinates / this")
+    torch_threads: int = Field(1, gt=0, description="torch threads of the on-board encoder")
+    init_seed: int = Field(0, description="weight init seed of a new (untrained) network")
 
 
 class PathSettings(BaseModel):
@@ -187,6 +264,7 @@ class Settings(BaseSettings):
     reward: RewardSettings = Field(default_factory=RewardSettings)
     service: ServiceSettings = Field(default_factory=ServiceSettings)
     edge: EdgeSettings = Field(default_factory=EdgeSettings)
+    encoder: EncoderSettings = Field(default_factory=EncoderSettings)
     paths: PathSettings = Field(default_factory=PathSettings)
     log_level: str = "INFO"
 

@@ -7,4 +7,4 @@ import typer
 app = typer.Typer(help="Benchmarks (JSON output with --json PATH, '-' = stdout).", no_args_is_help=True)
 
 # Each benchmark module registers its command on `app` when imported.
-# from ugvedge_cli.bench import codec  (added by the codec benchmark)
+from ugvedge_cli.bench import codec  # noqa: E402,F401  (registers `bench codec`)
