@@ -127,6 +127,9 @@ class ChannelSettings(BaseModel):
     alpha: float = Field(3.0, description="path-loss exponent (rayleigh mode)")
     access_point_xy: tuple[float, float] = (0.0, 0.0)
     min_distance_m: float = Field(1.0, gt=0, description="d is clipped below this (rayleigh mode)")
+    nominal_distance_m: float = Field(
+        10.0, gt=0, description="rayleigh mode: d where the UGV position is unknown (proxy)"
+    )
     loss_prob: float = Field(0.0, ge=0.0, le=1.0, description="uplink frame loss probability")
     seed: int = 0
 
@@ -177,6 +180,16 @@ class ServiceSettings(BaseModel):
     )
     keepalive_time_s: float = Field(20.0, gt=0, description="gRPC keepalive ping interval")
     keepalive_timeout_s: float = Field(10.0, gt=0, description="gRPC keepalive ack timeout")
+    proxy_metrics_port: int = Field(9102, description="proxy: Prometheus /metrics HTTP port")
+    proxy_spin_s: float = Field(
+        0.001, ge=0, description="proxy: end each hold by polling the loop for this long"
+    )
+    proxy_max_hold_s: float = Field(
+        5.0, gt=0, description="proxy: a frame whose T_up exceeds this is dropped (outage)"
+    )
+    proxy_max_queued_frames: int = Field(
+        64, gt=0, description="proxy: frames held per stream before it is refused"
+    )
 
 
 class EdgeSettings(BaseModel):

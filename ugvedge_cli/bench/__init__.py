@@ -8,3 +8,6 @@ app = typer.Typer(help="Benchmarks (JSON output with --json PATH, '-' = stdout).
 
 # Each benchmark module registers its command on `app` when imported.
 from ugvedge_cli.bench import codec  # noqa: E402,F401  (registers `bench codec`)
+from ugvedge_cli.bench import encode  # noqa: E402,F401  (registers `bench encode`)
+from ugvedge_cli.bench import sim  # noqa: E402,F401  (registers `bench sim`)
+from ugvedge_cli.bench import edge  # noqa: E402,F401  (registers `bench edge`)
