@@ -1,0 +1,192 @@
+"""The World gRPC service (proto/ugvedge/v1/world.proto) over the lock-step clock.
+
+One process serves one pair's world. The PyBullet world is opened as a shared-memory server
+(key per pair) so UGV processes on this host can cast their own LiDAR rays; ``Scan`` over gRPC
+returns the same points for clients elsewhere. Every bad request is answered with a gRPC status
+and a message; the server never dies of a request.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from simulator.lockstep import LockStepWorld, SteppableWorld, WorldRequestError, WorldSnapshot
+from ugvedge.config import Settings
+from ugvedge.frames import FrameError, role_from_proto
+from ugvedge.v1 import common_pb2, world_pb2, world_pb2_grpc
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = world_pb2.DESCRIPTOR.services_by_name["World"].full_name  # "ugvedge.v1.World"
+
+
+def grpc_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """Channel/server options raising the message limits for 20k-point scans."""
+    return [
+        ("grpc.max_send_message_length", int(max_message_bytes)),
+        ("grpc.max_receive_message_length", int(max_message_bytes)),
+    ]
+
+
+def status_proto(s: WorldSnapshot) -> world_pb2.WorldStatus:
+    return world_pb2.WorldStatus(
+        episode=s.episode,
+        seed=s.seed,
+        slot=s.slot,
+        sim_time_s=s.sim_time_s,
+        done=s.done,
+        outcome=s.outcome,
+        reason=s.reason,
+        shm_key=s.shm_key,
+    )
+
+
+class WorldServicer(world_pb2_grpc.WorldServicer):
+    """Maps World RPCs onto LockStepWorld; WorldRequestError -> its gRPC status."""
+
+    def __init__(self, clock: LockStepWorld) -> None:
+        self.clock = clock
+
+    async def Reset(self, request, context):  # noqa: N802 (gRPC method name)
+        return await self._call(context, lambda: self._reset(request))
+
+    async def Scan(self, request, context):  # noqa: N802
+        return await self._call(context, lambda: self._scan(request))
+
+    async def Drive(self, request, context):  # noqa: N802
+        return await self._call(context, lambda: self._drive(request))
+
+    async def Status(self, request, context):  # noqa: N802
+        return await self._call(context, lambda: self._status(request))
+
+    async def _reset(self, request: world_pb2.ResetRequest) -> world_pb2.WorldStatus:
+        return status_proto(await self.clock.reset(int(request.seed)))
+
+    async def _scan(self, request: world_pb2.ScanRequest) -> world_pb2.ScanReply:
+        result = await self.clock.scan(_role(request.role), int(request.slot))
+        reply = world_pb2.ScanReply(
+            slot=result.slot,
+            sim_time_s=result.sim_time_s,
+            num_points=len(result.points),
+            points=result.points.astype("<f4", copy=False).tobytes(),
+        )
+        if result.goal is not None:
+            d, b, h = result.goal
+            reply.goal.CopyFrom(
+                common_pb2.GoalVector(distance_m=d, bearing_rad=b, heading_error_rad=h)
+            )
+        return reply
+
+    async def _drive(self, request: world_pb2.DriveRequest) -> world_pb2.WorldStatus:
+        role = _role(request.role)
+        if not request.HasField("command"):
+            raise WorldRequestError("INVALID_ARGUMENT", "Drive needs a command")
+        snap = await self.clock.drive(
+            role,
+            int(request.slot),
+            request.command.linear_mps,
+            request.command.angular_radps,
+            request.apply_delay_s,
+        )
+        return status_proto(snap)
+
+    async def _status(self, request: world_pb2.StatusRequest) -> world_pb2.WorldStatus:
+        wait = int(request.wait_for_slot) or None
+        snap = await self.clock.status(wait, request.timeout_s)
+        return status_proto(snap)
+
+    async def _call(self, context: grpc.aio.ServicerContext, fn: Callable):
+        try:
+            return await fn()
+        except WorldRequestError as exc:
+            await context.abort(grpc.StatusCode[exc.code], exc.message)
+        except Exception as exc:  # the server must outlive any bug behind one request
+            log.exception("World request failed")
+            await context.abort(grpc.StatusCode.INTERNAL, f"world error: {exc}")
+
+
+def _role(value: int) -> str:
+    try:
+        return role_from_proto(value)
+    except FrameError as exc:
+        raise WorldRequestError("INVALID_ARGUMENT", exc.message) from None
+
+
+@dataclass
+class RunningWorldServer:
+    server: grpc.aio.Server
+    clock: LockStepWorld
+    port: int
+    health: health.aio.HealthServicer
+
+    async def stop(self, grace_s: float = 1.0) -> None:
+        await self.health.enter_graceful_shutdown()
+        await self.server.stop(grace_s)
+        await self.clock.close()
+
+
+async def start_world_server(
+    settings: Settings,
+    world_factory: Callable[[], SteppableWorld],
+    *,
+    host: str,
+    port: int,
+    shm_key: int = 0,
+    realtime: bool = False,
+) -> RunningWorldServer:
+    """Build the world (on its physics thread), then serve World + health + reflection.
+
+    ``port`` 0 binds a free port; the bound one is in the result.
+    """
+    clock = LockStepWorld(
+        world_factory,
+        settings.sim,
+        deadline_s=settings.service.world_slot_deadline_s,
+        max_wait_s=settings.service.world_status_max_wait_s,
+        realtime=realtime,
+        shm_key=shm_key,
+    )
+    await clock.start()
+    server = grpc.aio.server(options=grpc_options(settings.service.max_message_bytes))
+    world_pb2_grpc.add_WorldServicer_to_server(WorldServicer(clock), server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server
+    )
+    try:
+        bound = server.add_insecure_port(f"{host}:{port}")
+    except RuntimeError as exc:
+        await clock.close()
+        raise OSError(f"cannot bind the world service to {host}:{port}: {exc}") from exc
+    if bound == 0:
+        await clock.close()
+        raise OSError(f"cannot bind the world service to {host}:{port}")
+    await server.start()
+    for name in ("", SERVICE_NAME):
+        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    log.info(
+        "world service on %s:%d (shm key %s, %s clock)",
+        host,
+        bound,
+        shm_key or "none",
+        "real-time" if realtime else "lock-step",
+    )
+    return RunningWorldServer(server=server, clock=clock, port=bound, health=health_servicer)
+
+
+async def serve_forever(running: RunningWorldServer) -> None:
+    """Serve until cancelled (Ctrl-C / SIGTERM in the CLI), then shut down cleanly."""
+    try:
+        await running.server.wait_for_termination()
+    except asyncio.CancelledError:
+        pass
+    finally:
+        await running.stop()
