@@ -252,6 +252,33 @@ class EncoderSettings(BaseModel):
     init_seed: int = Field(0, description="weight init seed of a new (untrained) network")
 
 
+class PretrainSettings(BaseModel):
+    """Encoder pre-training (`ugvedge train encoder`, `ugvedge train codec`): data and schedule."""
+
+    seed: int = 0
+    train_episodes: int = Field(160, gt=0, description="noisy expert rollouts, train seeds")
+    val_episodes: int = Field(24, gt=0, description="noisy expert rollouts, validation seeds")
+    record_every: int = Field(5, gt=0, description="keep a scan pair every this many slots")
+    lidar_preset: str = Field("paper", description="LiDAR preset of the dataset scans")
+    noise_max: float = Field(1.5, ge=0, description="per-episode noise scale ~ U(0, this)")
+    steer_noise_radps: float = Field(0.2, ge=0, description="OU steering noise at scale 1")
+    speed_noise_mps: float = Field(0.03, ge=0, description="OU rear speed noise at scale 1")
+    delay_prob: float = Field(0.1, ge=0, le=1, description="chance a command is delayed")
+    delay_max_s: float = Field(0.25, ge=0, description="delayed commands apply U(0.1, this) late")
+    noise_warmup_slots: int = Field(10, ge=0, description="no noise while the pair starts off")
+    free_cap_m: float = Field(10.0, gt=0, description="targets: free distance capped here")
+    sectors: int = Field(16, gt=0, description="targets: azimuth sectors of free distance")
+    epochs: int = Field(4, gt=0)
+    batch_size: int = Field(32, gt=0)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(1e-5, ge=0)
+    head_hidden: int = Field(128, gt=0, description="regression head width (discarded)")
+    checkpoint_every_steps: int = Field(100, gt=0, description="mid-epoch checkpoints")
+    torch_threads: int = Field(2, gt=0)
+    compile: bool = Field(True, description="torch.compile the training step (static shapes)")
+    codec_trace_episodes: int = Field(3, ge=0, description="clean rollouts in latent_traces.npz")
+
+
 class PathSettings(BaseModel):
     """Where artifacts, stored stats and run outputs live."""
 
@@ -278,6 +305,7 @@ class Settings(BaseSettings):
     service: ServiceSettings = Field(default_factory=ServiceSettings)
     edge: EdgeSettings = Field(default_factory=EdgeSettings)
     encoder: EncoderSettings = Field(default_factory=EncoderSettings)
+    pretrain: PretrainSettings = Field(default_factory=PretrainSettings)
     paths: PathSettings = Field(default_factory=PathSettings)
     log_level: str = "INFO"
 

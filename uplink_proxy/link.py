@@ -1,0 +1,100 @@
+"""What the emulated uplink does to one frame: size it, sample g(t), decide hold or drop.
+
+Pure (no gRPC, no clock): the proxy's stream pump calls ``UplinkModel.admit`` once per frame and
+acts on the ``Admission`` it gets back, so the channel decisions are testable on their own and
+identical to the core's ``ShannonChannel`` for the same settings.
+
+Rayleigh mode needs the UGV's distance to the access point; uplink frames carry no position
+(the proto stays as it is), so the proxy places every UGV at ``channel.nominal_distance_m`` from
+``channel.access_point_xy``. Levels mode (the paper's experiment, the default) needs no position.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Literal
+
+from ugvedge.channel import ShannonChannel
+from ugvedge.config import ChannelSettings
+from ugvedge.frames import FrameError, frame_bits, role_from_proto
+from ugvedge.v1 import edge_pb2
+
+DropReason = Literal["loss", "outage"]
+
+_MAX_CACHED_PAIRS = 4096
+
+
+@dataclass(frozen=True)
+class Admission:
+    """The channel's verdict on one frame: who sent it, its size, g(t), rate, T_up, and whether
+    it is dropped (``drop`` = "loss" for the configured loss probability, "outage" when T_up is
+    beyond the longest hold the proxy is willing to emulate)."""
+
+    pair_id: str
+    role: str
+    slot: int
+    bits: int
+    gain_db: float
+    rate_bps: float
+    t_up_s: float
+    drop: DropReason | None
+
+    def stamp(self) -> edge_pb2.ChannelStamp:
+        return edge_pb2.ChannelStamp(
+            gain_db=self.gain_db,
+            rate_bps=self.rate_bps,
+            bits_on_air=self.bits,
+            t_up_s=self.t_up_s,
+        )
+
+
+class UplinkModel:
+    """One ShannonChannel per pair (bounded cache), applied to frames as they arrive."""
+
+    def __init__(self, settings: ChannelSettings, max_hold_s: float) -> None:
+        self.settings = settings
+        self.max_hold_s = float(max_hold_s)
+        ap_x, ap_y = settings.access_point_xy
+        # Where the proxy assumes a UGV is in rayleigh mode (see module docstring).
+        self.nominal_position_xy = (ap_x + settings.nominal_distance_m, ap_y)
+        self._channels: OrderedDict[str, ShannonChannel] = OrderedDict()
+
+    def channel(self, pair_id: str) -> ShannonChannel:
+        ch = self._channels.get(pair_id)
+        if ch is None:
+            ch = ShannonChannel(self.settings, pair_id)
+            self._channels[pair_id] = ch
+            if len(self._channels) > _MAX_CACHED_PAIRS:
+                self._channels.popitem(last=False)
+        else:
+            self._channels.move_to_end(pair_id)
+        return ch
+
+    def admit(self, frame: edge_pb2.UplinkFrame) -> Admission:
+        """Size and sample one frame. FrameError(INVALID_ARGUMENT) if the frame does not say
+        whose uplink it travels on (no pair id or no role): the channel cannot be sampled."""
+        if not frame.pair_id:
+            raise FrameError("INVALID_ARGUMENT", f"frame of slot {frame.slot} has no pair_id")
+        role = role_from_proto(frame.role)
+        slot = int(frame.slot)
+        bits = frame_bits(frame)
+        ch = self.channel(frame.pair_id)
+        position = self.nominal_position_xy if self.settings.mode == "rayleigh" else None
+        sample = ch.sample(role, slot, bits, position)
+        drop: DropReason | None = None
+        if ch.lost(role, slot):
+            drop = "loss"
+        elif not math.isfinite(sample.t_up_s) or sample.t_up_s > self.max_hold_s:
+            drop = "outage"
+        return Admission(
+            pair_id=frame.pair_id,
+            role=role,
+            slot=slot,
+            bits=bits,
+            gain_db=sample.gain_db,
+            rate_bps=sample.rate_bps,
+            t_up_s=sample.t_up_s,
+            drop=drop,
+        )
