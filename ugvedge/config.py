@@ -256,11 +256,11 @@ class PretrainSettings(BaseModel):
     """Encoder pre-training (`ugvedge train encoder`, `ugvedge train codec`): data and schedule."""
 
     seed: int = 0
-    train_episodes: int = Field(160, gt=0, description="noisy expert rollouts, train seeds")
-    val_episodes: int = Field(24, gt=0, description="noisy expert rollouts, validation seeds")
+    train_episodes: int = Field(220, gt=0, description="noisy expert rollouts, train seeds")
+    val_episodes: int = Field(30, gt=0, description="noisy expert rollouts, validation seeds")
     record_every: int = Field(5, gt=0, description="keep a scan pair every this many slots")
     lidar_preset: str = Field("paper", description="LiDAR preset of the dataset scans")
-    noise_max: float = Field(1.5, ge=0, description="per-episode noise scale ~ U(0, this)")
+    noise_max: float = Field(1.2, ge=0, description="per-episode noise scale ~ U(0, this)")
     steer_noise_radps: float = Field(0.2, ge=0, description="OU steering noise at scale 1")
     speed_noise_mps: float = Field(0.03, ge=0, description="OU rear speed noise at scale 1")
     delay_prob: float = Field(0.1, ge=0, le=1, description="chance a command is delayed")
@@ -276,7 +276,10 @@ class PretrainSettings(BaseModel):
     checkpoint_every_steps: int = Field(100, gt=0, description="mid-epoch checkpoints")
     torch_threads: int = Field(2, gt=0)
     compile: bool = Field(True, description="torch.compile the training step (static shapes)")
+    codec_episodes: int = Field(40, gt=0, description="noisy rollouts of the LSA corpus")
+    codec_seed_offset: int = Field(500, ge=0, description="corpus: validation seeds from here")
     codec_trace_episodes: int = Field(3, ge=0, description="clean rollouts in latent_traces.npz")
+    trace_seed_offset: int = Field(900, ge=0, description="traces: validation seeds from here")
 
 
 class PathSettings(BaseModel):
