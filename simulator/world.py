@@ -38,9 +38,9 @@ from simulator.robot import (
     PLATE_THICKNESS_M,
     DiffDrive,
     load_robot,
-    wrap,
     yaw_of,
 )
+from simulator.route import RouteTracker
 from ugvedge.config import ROLES, SimSettings
 
 if TYPE_CHECKING:
@@ -156,6 +156,7 @@ class WarehouseWorld:
         self.slot = 0
         self._step = 0
         self.layout: Layout | None = None
+        self._route: RouteTracker | None = None
         self._bodies: dict[str, int] = {}
         self._drives: dict[str, DiffDrive] = {}
         self._active: dict[str, tuple[float, float]] = {}
@@ -180,6 +181,7 @@ class WarehouseWorld:
         sim = self.sim
         layout = generate_layout(int(seed), sim)
         self.layout = layout
+        self._route = RouteTracker.for_layout(layout, sim)
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(
@@ -323,7 +325,9 @@ class WarehouseWorld:
         return (pts + self._lidar_offset[role].astype(np.float32)).astype(np.float32, copy=False)
 
     def goal_vector(self) -> tuple[float, float, float]:
-        """Front UGV's localization: (distance m, bearing rad, heading error rad) to the zone."""
+        """The front UGV's navigation goal vector, from its localization on its planned route:
+        (route distance left to the zone m, bearing to the route point ``route_lookahead_m``
+        ahead rad, heading error to the route's direction there rad), in its own frame."""
         pos, orn = p.getBasePositionAndOrientation(
             self._bodies["front"], physicsClientId=self.client_id
         )
@@ -380,10 +384,8 @@ class WarehouseWorld:
             raise RuntimeError("reset(seed) first")
 
     def _goal(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
-        assert self.layout is not None
-        zone = self.layout.zone
-        dx, dy = zone.cx - x, zone.cy - y
-        return (math.hypot(dx, dy), wrap(math.atan2(dy, dx) - yaw), wrap(zone.yaw - yaw))
+        assert self._route is not None
+        return self._route.goal_vector(x, y, yaw)
 
     def _robot_state(self, role: str) -> RobotState:
         c = self.client_id

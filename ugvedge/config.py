@@ -66,6 +66,13 @@ class SimSettings(BaseModel):
     hinge_damping_nms: float = Field(1.0, ge=0, description="passive plate hinge damping")
     clamp_preload_mps: float = Field(0.2, ge=0, description="rear push margin (reset, expert)")
     solver_iterations: int = Field(50, gt=0)
+    # Route of the front UGV's navigation stack (simulator/route.py): goal vector and expert
+    route_fillet_radius_m: float = Field(1.6, gt=0, description="corner fillet radius")
+    route_extend_past_zone_m: float = Field(4.0, ge=0, description="path runs on past the zone")
+    route_step_m: float = Field(0.05, gt=0, description="path resolution")
+    route_lookahead_m: float = Field(
+        1.0, gt=0, description="goal vector: carrot distance ahead on the route"
+    )
     # Warehouse layout (simulator/layout.py)
     zone_size_m: float = Field(1.2, gt=0, description="square loading zone side")
     route_length_m: tuple[float, float] = (8.0, 20.0)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from simulator.episodes import run_episode
-from simulator.expert import ExpertController, ExpertParams, smooth_route
+from simulator.expert import ExpertController
 from simulator.layout import generate_layout
+from simulator.route import smooth_route
 from simulator.world import WarehouseWorld
 from ugvedge.config import SimSettings
 
@@ -16,17 +17,18 @@ def test_smooth_route_rounds_corners_and_hits_the_zone() -> None:
     sim = SimSettings()
     lay = generate_layout(200_001, sim)  # a two-turn route
     assert lay.turns == 2
-    pr = ExpertParams()
-    path = smooth_route(lay.route, pr.fillet_radius_m, pr.extend_past_zone_m, pr.path_step_m)
+    path = smooth_route(
+        lay.route, sim.route_fillet_radius_m, sim.route_extend_past_zone_m, sim.route_step_m
+    )
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    assert np.all(steps < pr.path_step_m * 1.01)
+    assert np.all(steps < sim.route_step_m * 1.01)
     assert np.allclose(path[0], lay.route[0])
     to_zone = np.linalg.norm(path - (lay.zone.cx, lay.zone.cy), axis=1)
     assert to_zone.min() < 0.05
     # heading changes no faster than a fillet of fillet_radius_m allows
     heading = np.unwrap(np.arctan2(np.diff(path[:, 1]), np.diff(path[:, 0])))
-    curvature = np.abs(np.diff(heading)) / pr.path_step_m
-    assert curvature.max() <= 1.0 / pr.fillet_radius_m * 1.15
+    curvature = np.abs(np.diff(heading)) / sim.route_step_m
+    assert curvature.max() <= 1.0 / sim.route_fillet_radius_m * 1.15
     assert np.abs(np.diff(heading)).sum() == pytest.approx(lay.turns * np.pi / 2, rel=0.05)
     for x, y in path[: int(np.argmin(to_zone)) : 10]:  # up to the zone, clear of everything
         assert lay.clearance(float(x), float(y)) > 1.0

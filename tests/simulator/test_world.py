@@ -172,16 +172,26 @@ def test_set_command_refuses_bad_input(world: WarehouseWorld) -> None:
     assert world.state().front.command == (2.0, -2.0)
 
 
-def test_goal_vector_in_front_frame(world: WarehouseWorld) -> None:
+def test_goal_vector_follows_the_route(world: WarehouseWorld) -> None:
+    """Route distance left shrinks as the front drives; the bearing points at the carrot."""
     world.reset(SEED)
     st = world.state()
-    dist, bearing, heading_err = world.goal_vector()
-    z = world.layout.zone
-    assert dist == pytest.approx(math.hypot(z.cx - st.front.x, z.cy - st.front.y), abs=1e-6)
-    bx = st.front.x + dist * math.cos(st.front.yaw + bearing)
-    by = st.front.y + dist * math.sin(st.front.yaw + bearing)
-    assert (bx, by) == pytest.approx((z.cx, z.cy), abs=1e-6)
-    assert -math.pi <= heading_err < math.pi
+    dist0, bearing, heading_err = world.goal_vector()
+    route_len = sum(
+        math.dist(a, b) for a, b in zip(world.layout.route, world.layout.route[1:], strict=False)
+    )
+    assert dist0 == pytest.approx(route_len, abs=1.0)  # fillets shorten it a little
+    assert dist0 <= route_len + 1e-6
+    assert abs(bearing) < 0.3 and abs(heading_err) < 0.3  # the pair starts along the first leg
+    cx, cy, _ = world._route.carrot()
+    carrot_bearing = math.atan2(cy - st.front.y, cx - st.front.x) - st.front.yaw
+    assert math.remainder(bearing - carrot_bearing, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+    for _ in range(20):
+        world.set_command("front", 0.5, 0.0, world.sim_time)
+        world.set_command("rear", 0.7, 0.0, world.sim_time)
+        world.step_slot()
+    dist1 = world.goal_vector()[0]
+    assert dist0 - dist1 == pytest.approx(0.5 * 2.0, abs=0.35)  # about v * t along the route
 
 
 def test_scan_is_in_the_robot_frame_and_skips_own_body() -> None:
