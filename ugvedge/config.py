@@ -163,6 +163,10 @@ class RewardSettings(BaseModel):
     w6: float = 0.8
     w7: float = 0.2
     phi_t_deg: float = 15.0
+    spacing_scale_m: float = Field(0.1, gt=0, description="r2: spacing errors / this, clip 1")
+    t_up_scale_s: float = Field(0.2, gt=0, description="r3: max(T_up) / this, clipped to 1")
+    success_bonus: float = Field(10.0, ge=0, description="terminal reward on success")
+    failure_penalty: float = Field(10.0, ge=0, description="terminal cost on any failure")
 
 
 class ServiceSettings(BaseModel):
@@ -196,6 +200,14 @@ class ServiceSettings(BaseModel):
     )
     proxy_max_queued_frames: int = Field(
         64, gt=0, description="proxy: frames held per stream before it is refused"
+    )
+    ugv_downlink_deadline_s: float = Field(
+        2.0, gt=0, description="ugv: no downlink this long after a frame -> zero velocity"
+    )
+    ugv_backoff_initial_s: float = Field(0.2, gt=0, description="ugv: first reconnect wait")
+    ugv_backoff_max_s: float = Field(5.0, gt=0, description="ugv: reconnect wait cap")
+    ugv_scan_source: Literal["grpc", "shm"] = Field(
+        "grpc", description="ugv: World.Scan over gRPC, or own rays via PyBullet shared memory"
     )
 
 
@@ -275,7 +287,7 @@ class PretrainSettings(BaseModel):
     noise_warmup_slots: int = Field(10, ge=0, description="no noise while the pair starts off")
     free_cap_m: float = Field(10.0, gt=0, description="targets: free distance capped here")
     sectors: int = Field(16, gt=0, description="targets: azimuth sectors of free distance")
-    epochs: int = Field(4, gt=0)
+    epochs: int = Field(2, gt=0, description="sized for a 2-core machine shared by others")
     batch_size: int = Field(32, gt=0)
     lr: float = Field(1e-3, gt=0)
     weight_decay: float = Field(1e-5, ge=0)

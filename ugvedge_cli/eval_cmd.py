@@ -27,6 +27,22 @@ def eval_command(
     json_path: str | None = typer.Option(
         None, "--json", help="write the result here ('-' = stdout)"
     ),
+    strategy: str | None = typer.Option(
+        None,
+        "--strategy",
+        help="k strategy drl|full|fixed:K|random|greedy: run the in-process slot pipeline "
+        "(scan, encode, LSA, frame, channel, edge inference); --controller policies|expert",
+    ),
+    lidar_preset: str | None = typer.Option(None, "--lidar-preset", help="LiDAR preset"),
+    coherence_slots: int = typer.Option(
+        1, "--coherence-slots", min=1, help="pipeline: hold the channel gain N slots"
+    ),
+    stand_in_encoders: bool = typer.Option(
+        False,
+        "--stand-in-encoders",
+        help="expert + non-drl strategy only: untrained encoders/dev codec (the expert reads no "
+        "latent, so its episodes do not depend on them); labelled in the JSON",
+    ),
 ) -> None:
     """Run N episodes of a controller: success rate (Wilson 95% CI) and failure reasons."""
     s = settings_from(ctx)
@@ -36,6 +52,23 @@ def eval_command(
     seed_range = s.seeds.range(split)  # type: ignore[arg-type]
     if episodes > len(seed_range):
         fail(f"--episodes {episodes} exceeds the {len(seed_range)} seeds of split {split!r}")
+    if strategy is not None or controller == "policies":
+        from ugvedge_cli.eval_pipeline import eval_pipeline
+
+        eval_pipeline(
+            s,
+            controller=controller,
+            strategy=strategy or "full",
+            seeds=list(seed_range[:episodes]),
+            split=split,
+            lidar_preset=lidar_preset,
+            coherence_slots=coherence_slots,
+            workers=workers,
+            per_episode=per_episode,
+            json_path=json_path,
+            stand_in_encoders=stand_in_encoders,
+        )
+        return
     from simulator.episodes import CONTROLLERS, run_episodes, summarize
 
     if controller not in CONTROLLERS:

@@ -51,16 +51,18 @@ def main(
 
 app.add_typer(config_cmd.app, name="config")
 app.add_typer(bench.app, name="bench")
-
-
-@app.command("up")
-def up() -> None:
-    """Run the whole local stack (world, edge, proxy, UGV clients). Not built yet."""
-    typer.echo(
-        "ugvedge up is not built yet: it arrives with the distributed runtime "
-        "(world, edge, proxy and UGV client processes). Meanwhile: `ugvedge --help`."
-    )
-    raise typer.Exit(1)
+app.add_typer(__import__("ugvedge_cli.train_cmd", fromlist=["app"]).app, name="train")
+app.command("world")(__import__("ugvedge_cli.world_cmd", fromlist=["world"]).world)
+app.command("proxy")(__import__("ugvedge_cli.proxy_cmd", fromlist=["proxy"]).proxy)
+app.command("edge")(__import__("ugvedge_cli.edge_cmd", fromlist=["edge"]).edge)
+app.command("eval")(__import__("ugvedge_cli.eval_cmd", fromlist=["eval"]).eval_command)
+app.command("render")(__import__("ugvedge_cli.render_cmd", fromlist=["r"]).render_command)
+app.command("sweep")(__import__("ugvedge_cli.sweep_cmd", fromlist=["s"]).sweep_command)
+app.command("plots")(__import__("ugvedge_cli.sweep_cmd", fromlist=["s"]).plots_command)
+app.command("ugv")(__import__("ugvedge_cli.ugv_cmd", fromlist=["ugv"]).ugv)
+app.command("up")(__import__("ugvedge_cli.up", fromlist=["up"]).up)
+app.command("health")(__import__("ugvedge_cli.health_cmd", fromlist=["h"]).health)
+app.command("loadtest")(__import__("ugvedge_cli.loadtest", fromlist=["x"]).loadtest)
 
 
 if __name__ == "__main__":

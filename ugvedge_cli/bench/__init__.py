@@ -11,3 +11,5 @@ from ugvedge_cli.bench import codec  # noqa: E402,F401  (registers `bench codec`
 from ugvedge_cli.bench import encode  # noqa: E402,F401  (registers `bench encode`)
 from ugvedge_cli.bench import sim  # noqa: E402,F401  (registers `bench sim`)
 from ugvedge_cli.bench import edge  # noqa: E402,F401  (registers `bench edge`)
+from ugvedge_cli.bench import proxy  # noqa: E402,F401  (registers `bench proxy`)
+from ugvedge_cli.bench import bits  # noqa: E402,F401  (registers `bench bits`)

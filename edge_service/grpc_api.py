@@ -1,0 +1,88 @@
+"""The EdgeOffload gRPC servicer: a thin adapter from RPCs to ``EdgeService``.
+
+Control uses the explicit read/write API: a reader task takes frames off the stream and hands
+them to the service, the handler coroutine writes whatever lands in the stream's outbound queue.
+A refused frame turns into ``context.abort`` with its precise status (see service.py for why).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
+
+import grpc
+
+from edge_service.service import EdgeService, Rejected
+from edge_service.streams import CLOSE, Abort, Outbound, StreamChannel
+from ugvedge.v1 import edge_pb2, edge_pb2_grpc
+
+log = logging.getLogger(__name__)
+
+
+class EdgeOffloadServicer(edge_pb2_grpc.EdgeOffloadServicer):
+    def __init__(self, service: EdgeService) -> None:
+        self.service = service
+
+    async def Join(self, request: edge_pb2.JoinRequest, context: grpc.aio.ServicerContext):
+        try:
+            r = self.service.join(request)
+        except Rejected as exc:
+            await context.abort(exc.code, exc.message)
+        return edge_pb2.JoinReply(
+            session_token=r.session.token,
+            codec_id=r.codec_id,
+            codec_version=r.codec_version,
+            initial_k=r.initial_k,
+            strategy=r.strategy,
+            latent_dim=r.latent_dim,
+        )
+
+    async def ReportEpisode(
+        self, request: edge_pb2.EpisodeReport, context: grpc.aio.ServicerContext
+    ):
+        try:
+            episode_id, _stored = await self.service.report_episode(request)
+        except Rejected as exc:
+            await context.abort(exc.code, exc.message)
+        return edge_pb2.EpisodeAck(episode_id=episode_id)
+
+    async def Control(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
+        ch = self.service.open_stream(context.peer())
+        reader = asyncio.create_task(self._read(context, ch), name=f"edge-read-{ch.id}")
+        try:
+            while True:
+                item = await ch.queue.get()
+                if item is CLOSE:
+                    return
+                if isinstance(item, Abort):
+                    await context.abort(item.code, item.message)
+                assert isinstance(item, Outbound)
+                await context.write(item.downlink)
+                if item.on_written is not None:
+                    item.on_written()
+        finally:
+            reader.cancel()
+            self.service.close_stream(ch)
+
+    async def _read(self, context: grpc.aio.ServicerContext, ch: StreamChannel) -> None:
+        try:
+            while not ch.closed:
+                frame = await context.read()
+                if frame is grpc.aio.EOF:
+                    ch.on_eof()
+                    if not ch.closed:  # its last frame is still unanswered: bounded wait
+                        asyncio.get_running_loop().call_later(
+                            self.service.settings.edge.slot_deadline_s + 1.0, ch.close
+                        )
+                    return
+                self.service.handle_frame(ch, frame)
+        except Rejected as exc:
+            ch.abort(exc.code, exc.message)
+        except asyncio.CancelledError:
+            raise
+        except grpc.aio.AioRpcError:
+            ch.close()
+        except Exception:  # a bug must cost one stream, never the server
+            log.exception("Control stream %s failed", ch.id)
+            ch.abort(grpc.StatusCode.INTERNAL, "internal error while handling a frame")

@@ -1,0 +1,337 @@
+"""Pair coordination: turns each UGV's frames into processable pair slots.
+
+A pair collects one slot at a time. The slot is processed
+
+- *complete*: as soon as both roles' frames for it arrived;
+- *deadline*: ``slot_deadline_s`` after its first frame, if the partner's frame is still missing;
+- *superseded*: at once, when a frame for a newer slot arrives (the partner moved on, so the
+  missing frame was lost) or the episode is reported as over; a frame overtaken by its
+  partner's newer one (a longer uplink delay) is answered at once on its own.
+
+A slot processed without a role's frame reuses that role's last decompressed latent (the codec
+mean before any frame) and counts a *late* frame for it. A frame that arrives for a slot already
+processed is *dropped late* (counted; its latent still refreshes the role's last latent, being
+the newest thing the UGV saw). Both roles get a downlink for every processed slot, so a UGV
+whose frame was late still gets a command in lock-step; a client therefore takes the downlink
+with the newest slot >= its own as its answer.
+
+The coordinator does no inference: it hands ``SlotJob``s to the batcher and turns the batcher's
+results into downlinks (``finish``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from edge_service.metrics import EdgeMetrics
+from edge_service.store import EdgeStore
+from edge_service.strategies import KStrategy
+from edge_service.streams import Outbound, StreamChannel
+from ugvedge.config import ROLES
+from ugvedge.v1 import common_pb2, edge_pb2
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RoleFrame:
+    """What the edge keeps of one accepted frame."""
+
+    slot: int
+    latent: np.ndarray  # decompressed x~, (latent_dim,)
+    k: int
+    goal: tuple[float, float, float] | None
+    gain_db: float | None  # None: the frame passed no proxy
+    t_up_s: float | None
+    t_recv: float  # perf_counter
+
+
+@dataclass
+class SlotJob:
+    """One pair slot ready for inference, and its result once inferred."""
+
+    pair: PairState
+    slot: int
+    x_front: np.ndarray
+    x_rear: np.ndarray
+    goal: tuple[float, float, float]
+    gains_db: tuple[float | None, float | None]
+    t_up_s: dict[str, float]
+    present: tuple[str, ...]
+    strategy: KStrategy
+    path: str
+    t_ready: float
+    commands: dict[str, tuple[float, float]] = field(default_factory=dict)
+    next_k: tuple[int, int] | None = None
+    error: str | None = None
+    _writes_left: int = 0
+
+
+@dataclass
+class EpisodeAcc:
+    """Running sums of the current episode of a pair (reset by ReportEpisode)."""
+
+    started_at: float | None = None
+    slots: int = 0
+    k_sum: dict[str, int] = field(default_factory=lambda: dict.fromkeys(ROLES, 0))
+    k_n: dict[str, int] = field(default_factory=lambda: dict.fromkeys(ROLES, 0))
+    t_up_sum: float = 0.0
+    t_up_n: int = 0
+    frames: int = 0
+
+    def mean_k(self, role: str) -> float | None:
+        return self.k_sum[role] / self.k_n[role] if self.k_n[role] else None
+
+    def mean_t_up(self) -> float | None:
+        return self.t_up_sum / self.t_up_n if self.t_up_n else None
+
+
+@dataclass
+class PairState:
+    pair_id: str
+    strategy: KStrategy
+    channels: dict[str, StreamChannel | None] = field(default_factory=lambda: dict.fromkeys(ROLES))
+    pending_slot: int | None = None
+    pending: dict[str, RoleFrame] = field(default_factory=dict)
+    deadline: asyncio.TimerHandle | None = None
+    last_latent: dict[str, np.ndarray] = field(default_factory=dict)
+    last_goal: tuple[float, float, float] | None = None
+    last_gain_db: dict[str, float] = field(default_factory=dict)
+    last_done: int = -1
+    next_k: dict[str, int] = field(default_factory=dict)
+    episode: EpisodeAcc = field(default_factory=EpisodeAcc)
+    counts: dict[str, int] = field(
+        default_factory=lambda: {
+            "slots": 0,
+            "frames": 0,
+            "late": 0,
+            "duplicate": 0,
+            "invalid": 0,
+            "out_of_order": 0,
+            "dropped_late": 0,
+        }
+    )
+    last_seen: float | None = None
+
+
+class PairCoordinator:
+    """All pairs' slot state; every method runs on the event loop."""
+
+    def __init__(
+        self,
+        *,
+        priors: dict[str, np.ndarray],
+        slot_deadline_s: float,
+        dispatch: Callable[[SlotJob], None],
+        store: EdgeStore,
+        metrics: EdgeMetrics,
+        default_strategy: Callable[[str], KStrategy],
+        initial_k: Callable[[KStrategy], int],
+    ) -> None:
+        self.priors = priors
+        self.slot_deadline_s = slot_deadline_s
+        self.dispatch = dispatch
+        self.store = store
+        self.metrics = metrics
+        self.default_strategy = default_strategy
+        self.initial_k = initial_k
+        self.pairs: dict[str, PairState] = {}
+
+    # -- pairs and streams ---------------------------------------------------------------------
+    def pair(self, pair_id: str) -> PairState:
+        p = self.pairs.get(pair_id)
+        if p is None:
+            strategy = self.default_strategy(pair_id)
+            k0 = self.initial_k(strategy)
+            p = self.pairs[pair_id] = PairState(pair_id, strategy, next_k=dict.fromkeys(ROLES, k0))
+            self.metrics.pairs.set(len(self.pairs))
+        return p
+
+    def attach(self, ch: StreamChannel) -> None:
+        """Make ``ch`` the stream of its session's role; an older stream of it is ended."""
+        assert ch.session is not None
+        p = self.pair(ch.session.pair_id)
+        old = p.channels.get(ch.session.role)
+        if old is not None and old is not ch:
+            old.abort(
+                grpc.StatusCode.ABORTED, "superseded by a newer Control stream for this session"
+            )
+        p.channels[ch.session.role] = ch
+
+    def detach(self, ch: StreamChannel) -> None:
+        if ch.session is None:
+            return
+        p = self.pairs.get(ch.session.pair_id)
+        if p is not None and p.channels.get(ch.session.role) is ch:
+            p.channels[ch.session.role] = None
+
+    def count(self, p: PairState, role: str, kind: str) -> None:
+        p.counts[kind] += 1
+        self.store.record_event(p.pair_id, p.strategy.spec, role, kind)
+
+    # -- slots ---------------------------------------------------------------------------------
+    def submit(self, p: PairState, role: str, rf: RoleFrame, *, restart: bool) -> None:
+        """Take one accepted frame of ``role`` (see the module docstring for the rules)."""
+        p.last_seen = time.time()
+        p.counts["frames"] += 1
+        p.episode.frames += 1
+        if (
+            p.pending_slot is not None
+            and p.pending_slot != rf.slot
+            and (restart or rf.slot > p.pending_slot)
+        ):
+            self._close_pending(p, "superseded")
+        if restart:
+            p.last_done = -1
+        if rf.slot <= p.last_done:
+            self._refresh_last(p, role, rf)
+            self.count(p, role, "dropped_late")
+            self.metrics.frames_dropped_late.inc()
+            return
+        if p.pending_slot is not None and rf.slot < p.pending_slot:
+            # overtaken by the partner's newer frame (e.g. a longer uplink delay): its slot
+            # cannot complete any more, so answer it at once on its own
+            self._refresh_last(p, role, rf)
+            self._process(p, rf.slot, {role: rf}, "superseded")
+            return
+        if p.pending_slot is None:
+            p.pending_slot = rf.slot
+            p.deadline = asyncio.get_running_loop().call_later(
+                self.slot_deadline_s, self._on_deadline, p, rf.slot
+            )
+        p.pending[role] = rf
+        self._refresh_last(p, role, rf)
+        if len(p.pending) == len(ROLES):
+            self._close_pending(p, "complete")
+
+    def end_episode(self, p: PairState) -> None:
+        """Process what is pending and start slot numbering afresh (ReportEpisode)."""
+        if p.pending_slot is not None:
+            self._close_pending(p, "superseded")
+        p.last_done = -1
+
+    def _refresh_last(self, p: PairState, role: str, rf: RoleFrame) -> None:
+        p.last_latent[role] = rf.latent
+        if rf.goal is not None:
+            p.last_goal = rf.goal
+        if rf.gain_db is not None:
+            p.last_gain_db[role] = rf.gain_db
+
+    def _on_deadline(self, p: PairState, slot: int) -> None:
+        if p.pending_slot == slot:
+            p.deadline = None
+            self._close_pending(p, "deadline")
+
+    def _close_pending(self, p: PairState, path: str) -> None:
+        slot = p.pending_slot
+        assert slot is not None
+        if p.deadline is not None:
+            p.deadline.cancel()
+            p.deadline = None
+        frames, p.pending, p.pending_slot = p.pending, {}, None
+        self._process(p, slot, frames, path)
+
+    def _process(self, p: PairState, slot: int, frames: dict[str, RoleFrame], path: str) -> None:
+        """Turn one slot's frames (missing roles: last latent, counted late) into a SlotJob."""
+        p.last_done = max(p.last_done, slot)
+        now = time.perf_counter()
+        latents: dict[str, np.ndarray] = {}
+        t_up: dict[str, float] = {}
+        gains: list[float | None] = []
+        for role in ROLES:
+            rf = frames.get(role)
+            if rf is None:
+                latents[role] = p.last_latent.get(role, self.priors[role])
+                t_up[role] = 0.0
+                gains.append(p.last_gain_db.get(role))
+                self.count(p, role, "late")
+                self.metrics.late_by_role[role].inc()
+                continue
+            latents[role] = rf.latent
+            t_up[role] = rf.t_up_s or 0.0
+            gains.append(rf.gain_db)
+            self._record_frame(p, role, rf)
+        goal = frames["front"].goal if "front" in frames else None
+        job = SlotJob(
+            pair=p,
+            slot=slot,
+            x_front=latents["front"],
+            x_rear=latents["rear"],
+            goal=goal or p.last_goal or (0.0, 0.0, 0.0),
+            gains_db=(gains[0], gains[1]),
+            t_up_s=t_up,
+            present=tuple(r for r in ROLES if r in frames),
+            strategy=p.strategy,
+            path=path,
+            t_ready=now if path != "complete" else max(f.t_recv for f in frames.values()),
+        )
+        p.counts["slots"] += 1
+        ep = p.episode
+        if ep.started_at is None:
+            ep.started_at = time.time()
+        ep.slots += 1
+        self.metrics.slots_by_path[path].inc()
+        self.dispatch(job)
+
+    def _record_frame(self, p: PairState, role: str, rf: RoleFrame) -> None:
+        ep = p.episode
+        ep.k_sum[role] += rf.k
+        ep.k_n[role] += 1
+        if rf.t_up_s is not None:
+            ep.t_up_sum += rf.t_up_s
+            ep.t_up_n += 1
+            self.metrics.t_up_by_role[role].observe(rf.t_up_s)
+        self.metrics.k_by_role[role].observe(rf.k)
+        self.store.record_slot(p.pair_id, p.strategy.spec, role, rf.k, rf.t_up_s)
+
+    # -- results -> downlinks ------------------------------------------------------------------
+    def finish(self, job: SlotJob) -> None:
+        """Send both roles the job's downlinks (or a stop when inference failed)."""
+        p = job.pair
+        if job.next_k is not None:
+            p.next_k = {"front": job.next_k[0], "rear": job.next_k[1]}
+        outs: list[tuple[StreamChannel, edge_pb2.Downlink]] = []
+        for role in ROLES:
+            ch = p.channels.get(role)
+            if ch is None or ch.closed:
+                self.metrics.downlinks_undeliverable.inc()
+                continue
+            if job.error is not None:
+                dl = edge_pb2.Downlink(
+                    slot=job.slot,
+                    stop=True,
+                    stop_reason=job.error,
+                    t_up_s=job.t_up_s[role],
+                    next_k=p.next_k[role],
+                )
+            else:
+                lin, ang = job.commands[role]
+                dl = edge_pb2.Downlink(
+                    slot=job.slot,
+                    command=common_pb2.Command(linear_mps=lin, angular_radps=ang),
+                    next_k=p.next_k[role],
+                    t_up_s=job.t_up_s[role],
+                )
+            outs.append((ch, dl))
+        job._writes_left = len(outs)
+        for ch, dl in outs:
+            role = ch.role or ""
+            if not ch.send(Outbound(dl, functools.partial(self._written, job, role))):
+                self._written(job, role, sent=False)
+
+    def _written(self, job: SlotJob, role: str, sent: bool = True) -> None:
+        if sent:
+            self.metrics.sent_by_role[role].inc()
+        job._writes_left -= 1
+        if job._writes_left == 0 and sent:
+            dt = time.perf_counter() - job.t_ready
+            self.metrics.slot_latency.observe(dt)
+            self.metrics.latency_ring.add(dt)

@@ -1,0 +1,238 @@
+"""The edge process: grpc.aio server + admin API (uvicorn) on one asyncio loop.
+
+gRPC: EdgeOffload, the standard health service (``""`` and ``ugvedge.v1.EdgeOffload``) and
+server reflection; explicit message-size limits and keepalive from settings.service;
+SO_REUSEPORT off so a taken port fails loudly instead of being silently shared.
+Graceful shutdown (SIGTERM/SIGINT or ``stop()``): health NOT_SERVING -> the service drains
+(pending slots answered, every UGV told to stop) -> ``server.stop(grace)`` -> admin API down ->
+store flushed and closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gc
+import logging
+import signal
+import socket
+from collections.abc import Callable, Iterator
+
+import grpc
+import uvicorn
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from edge_service.admin import create_admin_app
+from edge_service.admin_token import resolve_admin_token
+from edge_service.grpc_api import EdgeOffloadServicer
+from edge_service.metrics import EdgeMetrics
+from edge_service.policies import PolicySet
+from edge_service.service import EdgeService
+from edge_service.store import EdgeStore
+from ugvedge.codec import LsaCodec, PrefixCodec
+from ugvedge.config import Settings
+from ugvedge.v1 import edge_pb2, edge_pb2_grpc
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = edge_pb2.DESCRIPTOR.services_by_name["EdgeOffload"].full_name
+
+
+class _EmbeddedUvicorn(uvicorn.Server):
+    """uvicorn without its own signal handling: the edge owns SIGTERM/SIGINT for both servers."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
+
+
+def _bind_admin_socket(host: str, port: int) -> socket.socket:
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"cannot bind the admin port {host}:{port}: {exc}") from exc
+    sock.listen(128)
+    sock.setblocking(False)
+    return sock
+
+
+def grpc_server_options(settings: Settings) -> list[tuple[str, int]]:
+    s = settings.service
+    keepalive_ms = int(s.keepalive_time_s * 1000)
+    return [
+        ("grpc.max_receive_message_length", s.max_message_bytes),
+        ("grpc.max_send_message_length", s.max_message_bytes),
+        ("grpc.keepalive_time_ms", keepalive_ms),
+        ("grpc.keepalive_timeout_ms", int(s.keepalive_timeout_s * 1000)),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.min_ping_interval_without_data_ms", max(1000, keepalive_ms // 2)),
+        ("grpc.http2.max_pings_without_data", 0),
+        ("grpc.so_reuseport", 0),
+    ]
+
+
+class EdgeServer:
+    """One running edge: ``await start()``, then ``await wait()`` or ``await stop()``."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        codecs: dict[str, LsaCodec | PrefixCodec],
+        policies: PolicySet,
+    ) -> None:
+        self.settings = settings
+        self.codecs = codecs
+        self.policies = policies
+        self.service: EdgeService | None = None
+        self.grpc_port: int | None = None
+        self.admin_port: int | None = None
+        self._grpc: grpc.aio.Server | None = None
+        self._health: health.aio.HealthServicer | None = None
+        self._uvicorn: _EmbeddedUvicorn | None = None
+        self._uvicorn_task: asyncio.Task[None] | None = None
+        self._stopped = asyncio.Event()
+        self._stopping = False
+
+    async def start(self) -> None:
+        """Bind both ports first (a taken port fails before anything runs), then start the
+        service, gRPC and the admin API; on any failure everything started is undone."""
+        s = self.settings
+        sock = _bind_admin_socket(s.service.host, s.service.admin_port)
+        server = grpc.aio.server(options=grpc_server_options(s))
+        address = f"{s.service.host}:{s.service.edge_port}"
+        try:
+            self.grpc_port = server.add_insecure_port(address)
+        except RuntimeError as exc:
+            sock.close()
+            raise OSError(f"cannot bind the edge gRPC port {address}: {exc}") from exc
+        self.admin_port = sock.getsockname()[1]
+        try:
+            await self._start_parts(server, sock)
+        except BaseException:
+            sock.close()
+            await server.stop(0)
+            if self.service is not None:
+                await self.service.close()
+            raise
+
+    async def _start_parts(self, server: grpc.aio.Server, sock: socket.socket) -> None:
+        s = self.settings
+        store = EdgeStore(
+            s.paths.db_path, bucket_s=s.edge.stats_bucket_s, flush_s=s.edge.store_flush_s
+        )
+        self.service = EdgeService(
+            s, codecs=self.codecs, policies=self.policies, store=store, metrics=EdgeMetrics()
+        )
+        await self.service.start()
+        edge_pb2_grpc.add_EdgeOffloadServicer_to_server(EdgeOffloadServicer(self.service), server)
+        self._health = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
+        reflection.enable_server_reflection(
+            (
+                SERVICE_NAME,
+                health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+                reflection.SERVICE_NAME,
+            ),
+            server,
+        )
+        await server.start()
+        self._grpc = server
+
+        token = resolve_admin_token(s.edge.admin_token, s.paths.db_path)
+        app = create_admin_app(self.service, token)
+        config = uvicorn.Config(
+            app,
+            log_config=None,
+            access_log=False,
+            lifespan="on",
+            log_level="warning",
+            timeout_graceful_shutdown=2,
+        )
+        self._uvicorn = _EmbeddedUvicorn(config)
+        self._uvicorn_task = asyncio.create_task(
+            self._uvicorn.serve(sockets=[sock]), name="edge-admin"
+        )
+        while not self._uvicorn.started:
+            if self._uvicorn_task.done():
+                await self._uvicorn_task  # raises the startup error
+                raise RuntimeError("admin API exited during startup")
+            await asyncio.sleep(0.01)
+
+        for name in ("", SERVICE_NAME):
+            await self._health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        log.info(
+            "edge serving gRPC on %s:%d, admin on http://%s:%d (strategy %s, %s, policies %s)",
+            s.service.host,
+            self.grpc_port,
+            s.service.host,
+            self.admin_port,
+            s.edge.default_strategy,
+            "batched" if s.edge.batched else "unbatched",
+            "trained" if self.policies.trained else "UNTRAINED",
+        )
+
+    async def stop(self, grace_s: float | None = None) -> None:
+        if self._stopping:
+            await self._stopped.wait()
+            return
+        self._stopping = True
+        grace = self.settings.edge.shutdown_grace_s if grace_s is None else grace_s
+        log.info("edge shutting down (grace %.1f s)", grace)
+        try:
+            if self._health is not None:
+                await self._health.enter_graceful_shutdown()
+            if self.service is not None:
+                await self.service.drain(timeout_s=grace)
+            if self._grpc is not None:
+                await self._grpc.stop(grace)
+            if self._uvicorn is not None and self._uvicorn_task is not None:
+                self._uvicorn.should_exit = True
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(self._uvicorn_task, timeout=grace + 3.0)
+            if self.service is not None:
+                await self.service.close()
+        finally:
+            self._stopped.set()
+            log.info("edge stopped")
+
+    async def wait(self) -> None:
+        await self._stopped.wait()
+
+
+def quiet_gc() -> None:
+    """Keep the cyclic GC off the slot path: everything alive after startup (torch, SB3, the
+    protobuf and FastAPI machinery: ~10^6 objects) moves to the permanent generation, and young
+    collections run less often. Without this, full collections walk all of it and stall the
+    loop for tens of milliseconds (measured up to 186 ms under load at 200 pairs). Per-slot
+    objects hold no cycles, so reference counting frees them anyway."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(20_000, 20, 20)
+
+
+async def serve(
+    settings: Settings,
+    *,
+    codecs: dict[str, LsaCodec | PrefixCodec],
+    policies: PolicySet,
+    on_started: Callable[[EdgeServer], None] | None = None,
+) -> None:
+    """Run an edge until SIGTERM/SIGINT, then shut down gracefully."""
+    server = EdgeServer(settings, codecs=codecs, policies=policies)
+    await server.start()
+    quiet_gc()
+    if on_started is not None:
+        on_started(server)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.stop()))
+    try:
+        await server.wait()
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(sig)

@@ -1,0 +1,119 @@
+"""`ugvedge edge` and `ugvedge bench edge` from the command line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from ugvedge_cli.main import app
+
+
+def test_edge_without_models_fails_clearly(tmp_path) -> None:
+    r = CliRunner().invoke(
+        app,
+        [
+            "edge",
+            "--models-dir",
+            str(tmp_path),
+            "--db",
+            str(tmp_path / "x.db"),
+            "--port",
+            "0",
+            "--admin-port",
+            "0",
+        ],
+    )
+    assert r.exit_code == 2 and "codec_lsa_front" in r.output and "not registered" in r.output
+
+
+def test_edge_bad_strategy_fails_clearly(tmp_path) -> None:
+    r = CliRunner().invoke(app, ["edge", "--strategy", "fixed:999", "--models-dir", str(tmp_path)])
+    assert r.exit_code == 2 and "fixed:K needs 1 <= K <= 127" in r.output
+
+
+def test_edge_serves_and_stops_on_sigterm(tmp_path, models_dir) -> None:
+    ready = tmp_path / "ready.json"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ugvedge_cli.main",
+            "edge",
+            "--port",
+            "0",
+            "--admin-port",
+            "0",
+            "--models-dir",
+            str(models_dir),
+            "--db",
+            str(tmp_path / "e.db"),
+            "--ready-file",
+            str(ready),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    import time
+
+    import httpx
+
+    try:
+        t_end = time.time() + 60
+        while not ready.exists() and time.time() < t_end and proc.poll() is None:
+            time.sleep(0.05)
+        info = json.loads(ready.read_text())
+        h = httpx.get(f"http://127.0.0.1:{info['admin_port']}/healthz").json()
+        assert h["status"] == "ok"
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert "edge stopped" in out
+
+
+@pytest.mark.slow
+def test_bench_edge_small_run(tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ugvedge_cli.main",
+            "bench",
+            "edge",
+            "--pairs",
+            "3",
+            "--duration",
+            "3",
+            "--warmup",
+            "1",
+            "--clients",
+            "1",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    for key in (
+        "pairs",
+        "rate_hz",
+        "frames_sent",
+        "frames_answered",
+        "frames_lost",
+        "slot_latency_ms_p50",
+        "slot_latency_ms_p99",
+        "throughput_fps",
+    ):
+        assert key in res
+    assert res["pairs"] == 3 and res["frames_sent"] == 3 * 2 * 30
+    assert res["frames_lost"] == 0 and res["frames_answered"] == res["frames_sent"]
+    assert res["slots_measured"] > 0 and res["policies_trained"] is False

@@ -1,0 +1,129 @@
+"""PairCoordinator rules, deterministically (no sockets): which slots are processed, when, with
+which latents, and what is counted."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+
+from edge_service.metrics import EdgeMetrics
+from edge_service.pairing import PairCoordinator, RoleFrame
+from edge_service.store import EdgeStore
+from edge_service.strategies import parse_strategy
+
+PRIOR = {"front": np.full(4, -1.0, np.float32), "rear": np.full(4, -2.0, np.float32)}
+
+
+def make(tmp_path, deadline=0.05):
+    jobs = []
+    store = EdgeStore(tmp_path / "p.sqlite3", flush_s=3600)
+    c = PairCoordinator(
+        priors=PRIOR,
+        slot_deadline_s=deadline,
+        dispatch=jobs.append,
+        store=store,
+        metrics=EdgeMetrics(),
+        default_strategy=lambda _p: parse_strategy("fixed:3", k_min=1, k_max=127),
+        initial_k=lambda _s: 3,
+    )
+    return c, jobs
+
+
+def rf(slot, value, k=5):
+    return RoleFrame(
+        slot=slot,
+        latent=np.full(4, value, np.float32),
+        k=k,
+        goal=(1.0, 0.0, 0.0),
+        gain_db=None,
+        t_up_s=None,
+        t_recv=0.0,
+    )
+
+
+def summary(jobs):
+    return [
+        (j.slot, j.path, j.present, round(float(j.x_front[0]), 4), round(float(j.x_rear[0]), 4))
+        for j in jobs
+    ]
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+def test_complete_overtaken_superseded_and_late(tmp_path) -> None:
+    async def go():
+        c, jobs = make(tmp_path, deadline=10)
+        p = c.pair("a")
+        c.submit(p, "front", rf(0, 0.1), restart=False)
+        c.submit(p, "rear", rf(0, 0.2), restart=False)  # complete
+        c.submit(p, "rear", rf(2, 0.4), restart=False)  # rear ahead: pending 2
+        c.submit(p, "front", rf(1, 0.3), restart=False)  # overtaken: answered alone
+        c.submit(p, "front", rf(2, 0.5), restart=False)  # completes 2
+        c.submit(p, "front", rf(3, 0.6), restart=False)
+        c.submit(p, "front", rf(4, 0.7), restart=False)  # rear's 3 lost: 3 superseded
+        c.submit(p, "rear", rf(3, 0.8), restart=False)  # too late: dropped, refreshes latent
+        c.submit(p, "rear", rf(4, 0.9), restart=False)
+        return c, p, jobs
+
+    c, p, jobs = run(go())
+    assert summary(jobs) == [
+        (0, "complete", ("front", "rear"), 0.1, 0.2),
+        (1, "superseded", ("front",), 0.3, 0.4),  # rear's newest latent
+        (2, "complete", ("front", "rear"), 0.5, 0.4),
+        (3, "superseded", ("front",), 0.6, 0.4),
+        (4, "complete", ("front", "rear"), 0.7, 0.9),
+    ]
+    assert p.counts["late"] == 2 and p.counts["dropped_late"] == 1 and p.counts["slots"] == 5
+    assert round(float(p.last_latent["rear"][0]), 4) == 0.9
+    c.store.close()
+
+
+def test_deadline_uses_prior_then_last_latent(tmp_path) -> None:
+    async def go():
+        c, jobs = make(tmp_path, deadline=0.05)
+        p = c.pair("d")
+        c.submit(p, "front", rf(0, 0.1), restart=False)  # rear never heard from: prior
+        await asyncio.sleep(0.15)
+        c.submit(p, "rear", rf(1, 0.2), restart=False)
+        c.submit(p, "front", rf(1, 0.3), restart=False)
+        c.submit(p, "front", rf(2, 0.4), restart=False)  # rear silent: its slot-1 latent
+        await asyncio.sleep(0.15)
+        return p, jobs
+
+    p, jobs = run(go())
+    assert summary(jobs) == [
+        (0, "deadline", ("front",), 0.1, -2.0),
+        (1, "complete", ("front", "rear"), 0.3, 0.2),
+        (2, "deadline", ("front",), 0.4, 0.2),
+    ]
+    assert p.counts["late"] == 2 and p.deadline is None
+
+
+def test_restart_and_end_episode(tmp_path) -> None:
+    async def go():
+        c, jobs = make(tmp_path, deadline=10)
+        p = c.pair("r")
+        for s in (0, 1):
+            c.submit(p, "front", rf(s, 0.1), restart=False)
+            c.submit(p, "rear", rf(s, 0.2), restart=False)
+        c.submit(p, "front", rf(2, 0.3), restart=False)
+        c.submit(p, "rear", rf(0, 0.4), restart=True)  # rear's world reset: 2 flushed first
+        c.submit(p, "front", rf(0, 0.5), restart=True)
+        c.submit(p, "front", rf(1, 0.6), restart=False)
+        c.end_episode(p)  # report arrives with slot 1 half filled: answered now
+        c.submit(p, "front", rf(0, 0.7), restart=False)  # numbering starts afresh
+        c.submit(p, "rear", rf(0, 0.8), restart=False)
+        return jobs
+
+    jobs = run(go())
+    assert [(j.slot, j.path) for j in jobs] == [
+        (0, "complete"),
+        (1, "complete"),
+        (2, "superseded"),
+        (0, "complete"),
+        (1, "superseded"),
+        (0, "complete"),
+    ]

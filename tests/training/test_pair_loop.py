@@ -1,0 +1,113 @@
+"""InProcessPair: the service classes' slot pipeline, deterministic per seed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from edge_service.strategies import parse_strategy
+from training.pair_loop import InProcessPair, summarize_episodes, untrained_pair
+from ugvedge.config import Settings
+from ugvedge.frames import paper_bits
+
+
+@pytest.fixture(scope="module")
+def pair(tiny_settings: Settings) -> InProcessPair:
+    p = untrained_pair(tiny_settings, lidar_preset="tiny", corpus_slots=10)
+    yield p
+    p.close()
+
+
+def _trajectory(pair: InProcessPair, seed: int, spec: str) -> list[tuple]:
+    from simulator.expert import ExpertController
+
+    strat = parse_strategy(spec, k_min=1, k_max=127, seed=3)
+    ex = ExpertController(pair.sim)
+    fr = pair.reset(seed, k_initial=127)
+    out = []
+    while True:
+        out.append(
+            (
+                fr.slot,
+                fr.k["front"],
+                fr.k["rear"],
+                fr.t_up_s["front"],
+                fr.t_up_s["rear"],
+                fr.x_tilde["front"].copy(),
+                fr.goal,
+                fr.state.box.pos,
+            )
+        )
+        cmd = pair.expert_commands(fr, ex)
+        o = pair.apply(fr, cmd)
+        pair.set_k(
+            *strat.choose(
+                pair_id=pair.pair_id,
+                slot=fr.slot,
+                gains_db=(fr.gain_db["front"], fr.gain_db["rear"]),
+                pi3_k=None,
+            )
+        )
+        if o is not None:
+            return out
+        fr = pair.sense()
+
+
+def test_same_seed_same_trajectory(pair: InProcessPair) -> None:
+    a = _trajectory(pair, 100_001, "random")
+    b = _trajectory(pair, 100_001, "random")
+    assert len(a) == len(b) > 3
+    for ra, rb in zip(a, b, strict=True):
+        assert ra[:5] == rb[:5] and ra[6] == rb[6] and ra[7] == rb[7]
+        np.testing.assert_array_equal(ra[5], rb[5])
+    ks = {r[1] for r in a}
+    assert len(ks) > 1  # random k really varied
+
+
+def test_frames_bits_and_latency_follow_k(pair: InProcessPair) -> None:
+    fr = pair.reset(100_002, k_initial=(1, 127))
+    assert fr.k == {"front": 1, "rear": 127}
+    # the real frame is bigger than the paper's payload count, and grows with k
+    assert fr.bits["rear"] > fr.bits["front"]
+    assert fr.bits["rear"] > paper_bits(127, "float32")
+    assert fr.bits["front"] > paper_bits(1, "float32") + 3 * 32  # + the goal vector
+    # T_up = bits / Shannon rate at this slot's gain
+    for role in ("front", "rear"):
+        assert fr.t_up_s[role] == pytest.approx(
+            fr.bits[role] / pair.channel.rate_bps(fr.gain_db[role])
+        )
+    # LSA at k = 127 of 128 reconstructs the latent closely; k = 1 does not
+    err_full = np.abs(fr.x_tilde["rear"] - fr.x["rear"]).max()
+    err_one = np.abs(fr.x_tilde["front"] - fr.x["front"]).max()
+    assert err_full < err_one
+
+
+def test_commands_apply_after_t_up(pair: InProcessPair) -> None:
+    fr = pair.reset(100_003, k_initial=127)
+    before = pair.world.state().front.command
+    pair.apply(fr, {"front": (0.5, 0.3), "rear": (0.7, 0.3)})
+    after = pair.world.state().front.command
+    assert after == (0.5, 0.3) and before != after
+    assert pair.world._pending["front"] == []  # applied at scan time + T_up inside the slot
+
+
+def test_run_episode_and_summary(pair: InProcessPair) -> None:
+    strat = parse_strategy("fixed:7", k_min=1, k_max=127)
+    st = pair.run_episode(100_004, controller="expert", strategy=strat)
+    assert st.mean_k_front == st.mean_k_rear == 7.0
+    s = summarize_episodes([st])
+    for key in (
+        "episodes",
+        "success_rate",
+        "ci95",
+        "mean_k_front",
+        "mean_k_rear",
+        "mean_t_up_ms",
+        "bits_per_slot",
+        "compression_ratio",
+        "reasons",
+    ):
+        assert key in s
+    assert 0 < s["compression_ratio"] < 0.01
+    with pytest.raises(ValueError):
+        pair.set_k(0, 5)

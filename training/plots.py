@@ -1,0 +1,185 @@
+"""The paper's figures from the training CSVs and eval JSONs (``ugvedge plots``), and the README
+results table.
+
+Fig. 4a-c: average reward per step of each training episode (pi1: r1, pi2: r2, pi3: r3), mean
+over runs with a +-1 std band; with a single run the band is the rolling std over ``window``
+episodes (said in the axis title). Fig. 5: task success per training episode (rolling mean).
+Fig. 6: mean k^f, k^r per training episode of phase 2. Success vs mean k: every eval JSON given,
+success rate with its Wilson 95% interval against the mean k per UGV.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+README_START = "<!-- results:start -->"
+README_END = "<!-- results:end -->"
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with Path(path).open() as f:
+        return list(csv.DictReader(f))
+
+
+def _series(runs: list[list[dict]], key: str) -> list[np.ndarray]:
+    return [np.asarray([float(r[key]) for r in rows], dtype=np.float64) for rows in runs if rows]
+
+
+def _band(series: list[np.ndarray], window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    if len(series) > 1:
+        n = min(len(s) for s in series)
+        m = np.stack([s[:n] for s in series])
+        return np.arange(n), m.mean(0), m.std(0), f"mean +- std over {len(series)} runs"
+    s = series[0]
+    mean = np.asarray([s[max(0, i - window + 1) : i + 1].mean() for i in range(len(s))])
+    std = np.asarray([s[max(0, i - window + 1) : i + 1].std() for i in range(len(s))])
+    return np.arange(len(s)), mean, std, f"1 run: rolling mean +- std over {window} episodes"
+
+
+def _plot_band(ax: Any, series: list[np.ndarray], window: int, label: str, color: str) -> str:
+    x, mean, std, how = _band(series, window)
+    ax.plot(x, mean, color=color, label=label)
+    ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.25)
+    return how
+
+
+def make_figures(
+    phase1_runs: list[Path],
+    phase2_runs: list[Path],
+    eval_jsons: list[Path],
+    out_dir: Path,
+    *,
+    window: int = 5,
+) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: dict[str, str] = {}
+    p1 = [
+        read_csv(Path(d) / "episodes.csv")
+        for d in phase1_runs
+        if (Path(d) / "episodes.csv").exists()
+    ]
+    p2 = [
+        read_csv(Path(d) / "episodes.csv")
+        for d in phase2_runs
+        if (Path(d) / "episodes.csv").exists()
+    ]
+
+    def save(fig: Any, name: str) -> None:
+        path = out_dir / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written[name] = str(path)
+
+    for name, key, runs, title, color in (
+        ("fig4a_reward_pi1.png", "reward1_per_step", p1, "pi1 (front): r1 per step", "C0"),
+        ("fig4b_reward_pi2.png", "reward2_per_step", p1, "pi2 (rear): r2 per step", "C1"),
+        ("fig4c_reward_pi3.png", "reward3_per_step", p2, "pi3 (k): r3 per step", "C2"),
+    ):
+        series = _series(runs, key)
+        if not series:
+            continue
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        how = _plot_band(ax, series, window, key, color)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel("average reward per step")
+        ax.set_title(f"{title}\n({how})", fontsize=9)
+        save(fig, name)
+
+    if p1 or p2:
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for runs, label, color in (
+            (p1, "phase 1 (DAgger episodes)", "C0"),
+            (p2, "phase 2 (PPO pi3 episodes)", "C2"),
+        ):
+            series = _series(runs, "success")
+            if series:
+                _plot_band(ax, series, max(window, 10), label, color)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel("task success (rolling mean)")
+        ax.legend(fontsize=8)
+        ax.set_title("Fig. 5: task success per training episode", fontsize=9)
+        save(fig, "fig5_success.png")
+
+    if p2:
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        _plot_band(ax, _series(p2, "mean_k_front"), window, "k^f", "C3")
+        how = _plot_band(ax, _series(p2, "mean_k_rear"), window, "k^r", "C4")
+        ax.set_xlabel("training episode")
+        ax.set_ylabel("mean k per slot")
+        ax.legend(fontsize=8)
+        ax.set_title(f"Fig. 6: k^f, k^r per phase-2 training episode\n({how})", fontsize=9)
+        save(fig, "fig6_k.png")
+
+    rows = [json.loads(Path(p).read_text()) for p in eval_jsons]
+    if rows:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in rows:
+            k = (r["mean_k_front"] + r["mean_k_rear"]) / 2
+            lo, hi = r["ci95"]
+            sr = r["success_rate"]
+            color = "C3" if r["strategy"].startswith("drl") else "C0"
+            ax.errorbar([k], [sr], yerr=[[sr - lo], [hi - sr]], fmt="o", color=color, capsize=3)
+            ax.annotate(_label(r), (k, sr), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        ax.set_xlabel("mean k per UGV")
+        ax.set_ylabel("success rate (Wilson 95% CI)")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title("success vs mean k (evaluation seeds)", fontsize=9)
+        save(fig, "success_vs_k.png")
+    return written
+
+
+def _label(r: dict[str, Any]) -> str:
+    extra = f" [{r['lidar_preset']}]" if r.get("lidar_preset") else ""
+    return f"{r.get('controller', '')}/{r['strategy']}{extra}"
+
+
+def results_table(eval_jsons: list[Path]) -> str:
+    """Markdown table of eval JSONs (one row each)."""
+    head = (
+        "| controller | strategy | LiDAR | split | episodes | success | 95% CI | k^f | k^r | "
+        "T_up ms | bits/slot | compression | failures |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for p in eval_jsons:
+        r = json.loads(Path(p).read_text())
+        fails = {k: v for k, v in r["reasons"].items() if k != "success"}
+        lines.append(
+            f"| {r.get('controller', '')} | {r['strategy']} | {r.get('lidar_preset', '')} | "
+            f"{r.get('split', '')} | {r['episodes']} | {r['success_rate']:.0%} | "
+            f"{r['ci95'][0]:.0%}-{r['ci95'][1]:.0%} | {r['mean_k_front']:.1f} | "
+            f"{r['mean_k_rear']:.1f} | {r['mean_t_up_ms']:.1f} | {r['bits_per_slot']:.0f} | "
+            f"{r['compression_ratio']:.2%} | {fails or '-'} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def update_readme(readme: Path, table: str, note: str = "") -> None:
+    """Replace the text between the results markers (appending a section if absent)."""
+    text = readme.read_text() if readme.exists() else ""
+    block = f"{README_START}\n{note}{table}{README_END}"
+    if README_START in text and README_END in text:
+        a = text.index(README_START)
+        b = text.index(README_END) + len(README_END)
+        text = text[:a] + block + text[b:]
+    else:
+        text = (
+            text.rstrip()
+            + "\n\n## Results (generated by `ugvedge plots --readme`)\n\n"
+            + block
+            + "\n"
+        )
+    readme.write_text(text)

@@ -1,0 +1,73 @@
+"""`ugvedge eval --strategy ...`: episodes through training.pair_loop.InProcessPair."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import typer
+
+from ugvedge_cli.common import fail, write_json
+
+
+def eval_pipeline(
+    settings: Any,
+    *,
+    controller: str,
+    strategy: str,
+    seeds: list[int],
+    split: str,
+    lidar_preset: str | None,
+    coherence_slots: int,
+    workers: int,
+    per_episode: bool,
+    json_path: str | None,
+    stand_in_encoders: bool = False,
+) -> dict[str, Any]:
+    """Evaluate ``controller`` (policies|expert) with k ``strategy``; print and write the JSON."""
+    from edge_service.strategies import StrategyError, parse_strategy
+    from training.evaluate import EvalSpec, evaluate
+    from ugv_client.artifacts_loader import ModelArtifactError
+    from ugvedge.artifacts import ArtifactError
+
+    if controller not in ("policies", "expert"):
+        fail(f"--controller must be policies or expert with --strategy, got {controller!r}")
+    c = settings.codec
+    try:
+        parse_strategy(strategy, k_min=c.k_min, k_max=c.k_max)
+        settings.sim.preset(lidar_preset)
+    except (StrategyError, ValueError) as exc:
+        fail(str(exc))
+    if stand_in_encoders and (controller != "expert" or strategy.strip().lower() == "drl"):
+        fail("--stand-in-encoders is only for --controller expert with a non-drl strategy")
+    spec = EvalSpec(
+        settings_json=settings.model_dump_json(),
+        strategy=strategy,
+        controller=controller,
+        lidar_preset=lidar_preset or settings.sim.lidar_preset,
+        models_dir=str(settings.paths.models_dir),
+        policy_paths=None,
+        coherence_slots=coherence_slots,
+        untrained=stand_in_encoders,
+    )
+    try:
+        out = evaluate(spec, seeds, workers=workers)
+    except (ArtifactError, ModelArtifactError) as exc:
+        fail(str(exc))
+    except RuntimeError as exc:
+        fail(str(exc))
+    out = {"split": split, "seeds": [seeds[0], seeds[-1]], **out}
+    if stand_in_encoders:
+        out["encoders"] = "stand-in (untrained; the expert reads no latent)"
+    if coherence_slots != 1:
+        out["coherence_slots"] = coherence_slots
+    if not per_episode:
+        out.pop("per_episode", None)
+    typer.echo(
+        f"{controller}/{strategy}: {out['successes']}/{out['episodes']} success "
+        f"({out['success_rate']:.1%}, 95% CI {out['ci95'][0]:.1%}-{out['ci95'][1]:.1%}), "
+        f"k {out['mean_k_front']:.1f}/{out['mean_k_rear']:.1f}, T_up {out['mean_t_up_ms']:.1f} ms, "
+        f"reasons {out['reasons']}",
+        err=True,
+    )
+    write_json(out, json_path)
+    return out

@@ -1,0 +1,108 @@
+"""A small process supervisor for `ugvedge up`: children in their own process groups, logs to
+files, clean shutdown (SIGTERM to each group in reverse start order, SIGKILL after a grace), so
+Ctrl-C leaves no orphans and no ports held."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def exited(self) -> bool:
+        return self.proc.poll() is not None
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+
+class Supervisor:
+    """``start(name, argv)`` children; ``stop_all()`` ends them all (also on errors)."""
+
+    def __init__(self, log_dir: Path, env: dict[str, str] | None = None) -> None:
+        self.log_dir = log_dir
+        self.env = env
+        self.children: list[Child] = []
+        log_dir.mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        path = self.log_dir / f"{name}.log"
+        with path.open("wb") as out:
+            proc = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,  # own process group: a Ctrl-C reaches us, not them
+                env=self.env,
+            )
+        child = Child(name, argv, proc, path)
+        self.children.append(child)
+        log.debug("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
+        return child
+
+    def get(self, name: str) -> Child:
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def failed(self, allowed_exit: set[str] | None = None) -> list[Child]:
+        """Children that exited, except those in ``allowed_exit`` that exited with 0."""
+        allowed = allowed_exit or set()
+        return [
+            c
+            for c in self.children
+            if c.exited and not (c.name in allowed and c.proc.returncode == 0)
+        ]
+
+    def stop(self, child: Child, grace_s: float) -> int | None:
+        if child.exited:
+            return child.proc.returncode
+        _signal_group(child.proc.pid, signal.SIGTERM)
+        try:
+            return child.proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0f s; killing it", child.name, grace_s)
+            _signal_group(child.proc.pid, signal.SIGKILL)
+            return child.proc.wait(5.0)
+
+    def stop_all(self, grace_s: float = 10.0) -> None:
+        """SIGTERM every child's group (newest first, so UGVs stop before what they use)."""
+        for child in reversed(self.children):
+            if not child.exited:
+                _signal_group(child.proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for child in reversed(self.children):
+            try:
+                child.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s; killing it", child.name, grace_s)
+                _signal_group(child.proc.pid, signal.SIGKILL)
+                child.proc.wait(5.0)
+            # the group may hold helpers of the child (none expected): end them too
+            _signal_group(child.proc.pid, signal.SIGKILL)
+
+
+def _signal_group(pgid: int, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pgid, sig)
