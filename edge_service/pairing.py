@@ -1,19 +1,19 @@
 """Pair coordination: turns each UGV's frames into processable pair slots.
 
-A pair collects one slot at a time. The slot is processed
+Frames wait per slot. Slots are processed in increasing order, each exactly once:
 
 - *complete*: as soon as both roles' frames for it arrived;
-- *deadline*: ``slot_deadline_s`` after its first frame, if the partner's frame is still missing;
-- *superseded*: at once, when a frame for a newer slot arrives (the partner moved on, so the
-  missing frame was lost) or the episode is reported as over; a frame overtaken by its
-  partner's newer one (a longer uplink delay) is answered at once on its own.
+- *superseded*: at once, when every role missing from it has already sent a newer slot (each
+  role's slots increase, so the missing frame was lost or skipped), when a newer slot gets
+  processed, or when the episode is reported over;
+- *deadline*: ``slot_deadline_s`` after its first frame, if the partner's frame is still
+  missing and the partner has not moved on (its frame may just be held longer by the uplink).
 
-A slot processed without a role's frame reuses that role's last decompressed latent (the codec
-mean before any frame) and counts a *late* frame for it. A frame that arrives for a slot already
-processed is *dropped late* (counted; its latent still refreshes the role's last latent, being
-the newest thing the UGV saw). Both roles get a downlink for every processed slot, so a UGV
-whose frame was late still gets a command in lock-step; a client therefore takes the downlink
-with the newest slot >= its own as its answer.
+A slot processed without a role's frame uses that role's newest decompressed latent (the codec
+mean before any frame) and counts a *late* frame for it. A frame for a slot already processed
+is *dropped late* (counted; its latent still becomes the role's newest). Both roles get a
+downlink for every processed slot, so a UGV whose frame was late still gets a command in
+lock-step; a client therefore takes the downlink with the newest slot >= its own as its answer.
 
 The coordinator does no inference: it hands ``SlotJob``s to the batcher and turns the batcher's
 results into downlinks (``finish``).
@@ -99,9 +99,10 @@ class PairState:
     pair_id: str
     strategy: KStrategy
     channels: dict[str, StreamChannel | None] = field(default_factory=lambda: dict.fromkeys(ROLES))
-    pending_slot: int | None = None
-    pending: dict[str, RoleFrame] = field(default_factory=dict)
-    deadline: asyncio.TimerHandle | None = None
+    pending: dict[int, dict[str, RoleFrame]] = field(default_factory=dict)  # slot -> frames
+    deadlines: dict[int, asyncio.TimerHandle] = field(default_factory=dict)
+    last_slot: dict[str, int] = field(default_factory=lambda: dict.fromkeys(ROLES, -1))
+    restarted: set[str] = field(default_factory=set)  # roles that reset to slot 0 this episode
     last_latent: dict[str, np.ndarray] = field(default_factory=dict)
     last_goal: tuple[float, float, float] | None = None
     last_gain_db: dict[str, float] = field(default_factory=dict)
@@ -120,6 +121,11 @@ class PairState:
         }
     )
     last_seen: float | None = None
+
+    @property
+    def pending_slot(self) -> int | None:
+        """The oldest slot still waiting for a frame."""
+        return min(self.pending) if self.pending else None
 
 
 class PairCoordinator:
@@ -183,40 +189,56 @@ class PairCoordinator:
         p.last_seen = time.time()
         p.counts["frames"] += 1
         p.episode.frames += 1
-        if (
-            p.pending_slot is not None
-            and p.pending_slot != rf.slot
-            and (restart or rf.slot > p.pending_slot)
-        ):
-            self._close_pending(p, "superseded")
-        if restart:
-            p.last_done = -1
+        if restart:  # the role's slot clock went back to 0: a new episode ...
+            if role in p.restarted or not p.restarted:
+                self.end_episode(p)  # ... unless the partner already started it
+            p.restarted.add(role)
+            p.last_slot[role] = rf.slot
+        p.last_slot[role] = max(p.last_slot[role], rf.slot)
+        self._refresh_last(p, role, rf)
         if rf.slot <= p.last_done:
-            self._refresh_last(p, role, rf)
             self.count(p, role, "dropped_late")
             self.metrics.frames_dropped_late.inc()
             return
-        if p.pending_slot is not None and rf.slot < p.pending_slot:
-            # overtaken by the partner's newer frame (e.g. a longer uplink delay): its slot
-            # cannot complete any more, so answer it at once on its own
-            self._refresh_last(p, role, rf)
-            self._process(p, rf.slot, {role: rf}, "superseded")
-            return
-        if p.pending_slot is None:
-            p.pending_slot = rf.slot
-            p.deadline = asyncio.get_running_loop().call_later(
+        frames = p.pending.get(rf.slot)
+        if frames is None:
+            frames = p.pending[rf.slot] = {}
+            p.deadlines[rf.slot] = asyncio.get_running_loop().call_later(
                 self.slot_deadline_s, self._on_deadline, p, rf.slot
             )
-        p.pending[role] = rf
-        self._refresh_last(p, role, rf)
-        if len(p.pending) == len(ROLES):
-            self._close_pending(p, "complete")
+        frames[role] = rf
+        self._advance(p)
+
+    def _advance(self, p: PairState) -> None:
+        """Process pending slots, oldest first, while the oldest can be answered now."""
+        pending = p.pending
+        while pending:
+            slot = min(pending) if len(pending) > 1 else next(iter(pending))
+            frames = pending[slot]
+            if len(frames) == len(ROLES):
+                self._pop_and_process(p, slot, "complete")
+                continue
+            for r in ROLES:  # every missing role has moved past this slot: its frame is lost
+                if r not in frames and p.last_slot[r] <= slot:
+                    break
+            else:
+                self._pop_and_process(p, slot, "superseded")
+                continue
+            # the oldest waits for its partner; a newer complete slot would supersede it, but
+            # roles' slots increase, so a complete newer slot implies the loop above went on
+            return
+
+    def flush(self, p: PairState) -> None:
+        """Answer every pending slot now (episode over, restart, shutdown)."""
+        for slot in sorted(p.pending):
+            self._pop_and_process(p, slot, "superseded")
 
     def end_episode(self, p: PairState) -> None:
         """Process what is pending and start slot numbering afresh (ReportEpisode)."""
-        if p.pending_slot is not None:
-            self._close_pending(p, "superseded")
+        self.flush(p)
         p.last_done = -1
+        p.last_slot = dict.fromkeys(ROLES, -1)
+        p.restarted = set()
 
     def _refresh_last(self, p: PairState, role: str, rf: RoleFrame) -> None:
         p.last_latent[role] = rf.latent
@@ -226,17 +248,22 @@ class PairCoordinator:
             p.last_gain_db[role] = rf.gain_db
 
     def _on_deadline(self, p: PairState, slot: int) -> None:
-        if p.pending_slot == slot:
-            p.deadline = None
-            self._close_pending(p, "deadline")
+        p.deadlines.pop(slot, None)
+        if slot in p.pending:
+            self._process_upto(p, slot, "deadline")
+            self._pop_and_process(p, slot, "deadline")
+            self._advance(p)
 
-    def _close_pending(self, p: PairState, path: str) -> None:
-        slot = p.pending_slot
-        assert slot is not None
-        if p.deadline is not None:
-            p.deadline.cancel()
-            p.deadline = None
-        frames, p.pending, p.pending_slot = p.pending, {}, None
+    def _process_upto(self, p: PairState, slot: int, path: str) -> None:
+        """Process every pending slot older than ``slot``."""
+        for older in sorted(s for s in p.pending if s < slot):
+            self._pop_and_process(p, older, path)
+
+    def _pop_and_process(self, p: PairState, slot: int, path: str) -> None:
+        frames = p.pending.pop(slot)
+        handle = p.deadlines.pop(slot, None)
+        if handle is not None:
+            handle.cancel()
         self._process(p, slot, frames, path)
 
     def _process(self, p: PairState, slot: int, frames: dict[str, RoleFrame], path: str) -> None:

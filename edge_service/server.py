@@ -16,6 +16,7 @@ import gc
 import logging
 import signal
 import socket
+import sys
 from collections.abc import Callable, Iterator
 
 import grpc
@@ -204,15 +205,20 @@ class EdgeServer:
         await self._stopped.wait()
 
 
-def quiet_gc() -> None:
-    """Keep the cyclic GC off the slot path: everything alive after startup (torch, SB3, the
-    protobuf and FastAPI machinery: ~10^6 objects) moves to the permanent generation, and young
-    collections run less often. Without this, full collections walk all of it and stall the
-    loop for tens of milliseconds (measured up to 186 ms under load at 200 pairs). Per-slot
-    objects hold no cycles, so reference counting frees them anyway."""
+def tune_runtime() -> None:
+    """Keep the interpreter's housekeeping off the slot path (process-wide, so only for the
+    ``ugvedge edge`` process, not for servers embedded in tests).
+
+    GC: everything alive after startup (torch, SB3, protobuf and FastAPI machinery, ~10^6
+    objects) moves to the permanent generation and young collections run less often; without
+    this, full collections walk all of it and stall the loop for tens of milliseconds (measured
+    up to 186 ms at 200 pairs). Per-slot objects hold no cycles; reference counting frees them.
+    GIL: the store's writer thread merges its buckets in Python (~10 ms per flush at 200 pairs);
+    a 0.5 ms switch interval (default 5 ms) bounds how long the loop waits for the GIL then."""
     gc.collect()
     gc.freeze()
     gc.set_threshold(20_000, 20, 20)
+    sys.setswitchinterval(0.0005)
 
 
 async def serve(
@@ -225,7 +231,7 @@ async def serve(
     """Run an edge until SIGTERM/SIGINT, then shut down gracefully."""
     server = EdgeServer(settings, codecs=codecs, policies=policies)
     await server.start()
-    quiet_gc()
+    tune_runtime()
     if on_started is not None:
         on_started(server)
     loop = asyncio.get_running_loop()

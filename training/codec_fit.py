@@ -209,9 +209,8 @@ def fit_codecs(
 ) -> dict[str, Any]:
     """The whole of `ugvedge train codec`; returns a summary (also runs/codec/summary.json)."""
     import torch
-    from tqdm.auto import tqdm
 
-    from training.encoder_pretrain import dataset_fingerprint, dump_json
+    from training.encoder_pretrain import dataset_fingerprint, dump_json, progress_bar
     from ugv_client.artifacts_loader import encoder_artifact_name, load_encoder
     from ugvedge.artifacts import ArtifactStore
 
@@ -225,7 +224,7 @@ def fit_codecs(
     root = run_dir / f"codec_data_{dataset_fingerprint(settings)}"
 
     t0 = time.perf_counter()
-    bar = tqdm(total=n_corpus, desc="corpus rollouts", unit="ep", disable=not show_progress)
+    bar = progress_bar(total=n_corpus, desc="corpus rollouts", unit="ep", disable=not show_progress)
     paths = collect(
         settings,
         root,
@@ -236,7 +235,7 @@ def fit_codecs(
     )
     bar.close()
     corpus_recs = [read_shard(p) for p in paths]
-    bar = tqdm(total=n_traces, desc="trace rollouts", unit="ep", disable=not show_progress)
+    bar = progress_bar(total=n_traces, desc="trace rollouts", unit="ep", disable=not show_progress)
     traces = trace_records(settings, root, n_traces, pt.trace_seed_offset, progress=bar.update)
     bar.close()
     data_wall = time.perf_counter() - t0

@@ -59,6 +59,16 @@ LR_FLOOR = 0.1  # cosine decays to this fraction of lr
 # ----------------------------------------------------------------------------- pieces
 
 
+def progress_bar(**kwargs: Any) -> Any:
+    """A tqdm bar on stderr: live on a terminal, one line every 30 s into a log file."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+    return tqdm(mininterval=0.5 if tty else 30.0, **kwargs)
+
+
 @dataclass
 class TargetNormalizer:
     """z-scoring of the targets with train-split statistics (saved with the encoder)."""
@@ -246,8 +256,6 @@ def train_role(
     show_progress: bool = True,
 ) -> RoleResult:
     """Pre-train one role's encoder; checkpoints and CSV log under ``run_dir / role``."""
-    from tqdm.auto import tqdm
-
     pt = settings.pretrain
     out_dir = run_dir / role
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -301,7 +309,7 @@ def train_role(
         csv_path.unlink()
 
     gcache = run_dir / f"groups_{grouping_key(cfg)}"
-    bar_g = tqdm(
+    bar_g = progress_bar(
         total=len(train) + len(val),
         desc=f"{role} grouping",
         disable=not show_progress,
@@ -357,7 +365,7 @@ def train_role(
 
     model.train()
     head.train()
-    bar = tqdm(
+    bar = progress_bar(
         total=total,
         initial=state["global_step"],
         desc=f"train {role}",
@@ -548,13 +556,11 @@ def collect_dataset(
     show_progress: bool = True,
 ) -> dict[str, list[Path]]:
     """Shards for both splits (existing ones kept), with a progress bar per split."""
-    from tqdm.auto import tqdm
-
     from training.scan_dataset import collect
 
     out: dict[str, list[Path]] = {}
     for split, n in (("train", train_episodes), ("validation", val_episodes)):
-        bar = tqdm(total=n, desc=f"rollouts {split}", unit="ep", disable=not show_progress)
+        bar = progress_bar(total=n, desc=f"rollouts {split}", unit="ep", disable=not show_progress)
         counts = {"samples": 0, "fail": 0}
 
         def tick(rec: Any, bar: Any = bar, counts: dict[str, int] = counts) -> None:

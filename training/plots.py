@@ -125,40 +125,73 @@ def make_figures(
 
     rows = [json.loads(Path(p).read_text()) for p in eval_jsons]
     if rows:
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        groups: dict[str, list[dict[str, Any]]] = {}
         for r in rows:
-            k = (r["mean_k_front"] + r["mean_k_rear"]) / 2
-            lo, hi = r["ci95"]
-            sr = r["success_rate"]
-            color = "C3" if r["strategy"].startswith("drl") else "C0"
-            ax.errorbar([k], [sr], yerr=[[sr - lo], [hi - sr]], fmt="o", color=color, capsize=3)
-            ax.annotate(_label(r), (k, sr), textcoords="offset points", xytext=(4, 4), fontsize=7)
+            st = r["strategy"]
+            kind = "fixed:K" if st.startswith("fixed:") or st == "full" else st
+            lbl = f"{r.get('controller', '')} {kind}"
+            if kind != "fixed:K":
+                lbl += f" (k_initial {_k_initial(r)})"
+            if not r.get("encoders"):
+                lbl += f" [{r.get('lidar_preset')}]"
+            groups.setdefault(lbl, []).append(r)
+        markers = "osD^v<>px*h"
+        for i, (lbl, rs) in enumerate(sorted(groups.items())):
+            rs = sorted(rs, key=lambda r: r["mean_k_front"] + r["mean_k_rear"])
+            k = np.asarray([(r["mean_k_front"] + r["mean_k_rear"]) / 2 for r in rs])
+            sr = np.asarray([r["success_rate"] for r in rs])
+            lo = sr - np.asarray([r["ci95"][0] for r in rs])
+            hi = np.asarray([r["ci95"][1] for r in rs]) - sr
+            ax.errorbar(
+                k,
+                sr,
+                yerr=[lo, hi],
+                fmt=markers[i % len(markers)] + "-",
+                capsize=3,
+                label=lbl,
+                alpha=0.85,
+            )
         ax.set_xlabel("mean k per UGV")
         ax.set_ylabel("success rate (Wilson 95% CI)")
         ax.set_ylim(-0.05, 1.05)
+        ax.legend(fontsize=7, loc="lower left")
         ax.set_title("success vs mean k (evaluation seeds)", fontsize=9)
         save(fig, "success_vs_k.png")
     return written
 
 
-def _label(r: dict[str, Any]) -> str:
-    extra = f" [{r['lidar_preset']}]" if r.get("lidar_preset") else ""
-    return f"{r.get('controller', '')}/{r['strategy']}{extra}"
+def _k_initial(r: dict[str, Any]) -> str:
+    st = r["strategy"]
+    if st == "full":
+        return "127"
+    if st.startswith("fixed:"):
+        return st.split(":", 1)[1]
+    return str(r.get("k_initial", "?"))
+
+
+def _order(r: dict[str, Any]) -> tuple:
+    st = r["strategy"]
+    rank = {"drl": 0, "full": 1}.get(st, 2 if st.startswith("fixed:") else 3)
+    k = int(st.split(":", 1)[1]) if st.startswith("fixed:") else 0
+    return (r.get("controller", ""), rank, k, st, _k_initial(r), r.get("lidar_preset") or "")
 
 
 def results_table(eval_jsons: list[Path]) -> str:
-    """Markdown table of eval JSONs (one row each)."""
+    """Markdown table of eval JSONs (one row each). LiDAR "no scan": the expert with a k
+    strategy that needs no pi3 reads no scan or latent, so no preset applies."""
     head = (
-        "| controller | strategy | LiDAR | split | episodes | success | 95% CI | k^f | k^r | "
-        "T_up ms | bits/slot | compression | failures |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| controller | strategy | k_initial | LiDAR | split | episodes | success | 95% CI | "
+        "k^f | k^r | T_up ms | bits/slot | compression | failures |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
+    rows = sorted((json.loads(Path(p).read_text()) for p in eval_jsons), key=_order)
     lines = []
-    for p in eval_jsons:
-        r = json.loads(Path(p).read_text())
+    for r in rows:
         fails = {k: v for k, v in r["reasons"].items() if k != "success"}
+        lidar = "no scan" if r.get("encoders") else r.get("lidar_preset", "")
         lines.append(
-            f"| {r.get('controller', '')} | {r['strategy']} | {r.get('lidar_preset', '')} | "
+            f"| {r.get('controller', '')} | {r['strategy']} | {_k_initial(r)} | {lidar} | "
             f"{r.get('split', '')} | {r['episodes']} | {r['success_rate']:.0%} | "
             f"{r['ci95'][0]:.0%}-{r['ci95'][1]:.0%} | {r['mean_k_front']:.1f} | "
             f"{r['mean_k_rear']:.1f} | {r['mean_t_up_ms']:.1f} | {r['bits_per_slot']:.0f} | "

@@ -147,7 +147,7 @@ class CodecSettings(BaseModel):
     latent_dim: int = 128
     k_min: int = 1
     k_max: int = 127
-    k_initial: int = 127
+    k_initial: int = 20
     codec: Literal["lsa", "prefix"] = "lsa"
     dtype: Literal["float32", "float16"] = "float32"
 
@@ -231,7 +231,7 @@ class EdgeSettings(BaseModel):
         "codec_{codec}_{role}", description="artifact name of a role's codec basis (template)"
     )
     stats_bucket_s: float = Field(60.0, gt=0, description="time bucket of stored slot stats")
-    store_flush_s: float = Field(0.5, gt=0, description="store writer flush interval")
+    store_flush_s: float = Field(2.0, gt=0, description="store writer flush interval")
     shutdown_grace_s: float = Field(2.0, ge=0, description="drain time on graceful shutdown")
     latency_samples: int = Field(200_000, gt=0, description="slot latencies kept for /v1/latency")
     max_pending_downlinks: int = Field(64, gt=0, description="per stream, before it is dropped")

@@ -43,6 +43,9 @@ def eval_command(
         help="expert + non-drl strategy only: untrained encoders/dev codec (the expert reads no "
         "latent, so its episodes do not depend on them); labelled in the JSON",
     ),
+    record: bool = typer.Option(
+        False, "--record", help="pipeline: store the figures in the policies' manifest meta"
+    ),
 ) -> None:
     """Run N episodes of a controller: success rate (Wilson 95% CI) and failure reasons."""
     s = settings_from(ctx)
@@ -67,6 +70,7 @@ def eval_command(
             per_episode=per_episode,
             json_path=json_path,
             stand_in_encoders=stand_in_encoders,
+            record=record,
         )
         return
     from simulator.episodes import CONTROLLERS, run_episodes, summarize

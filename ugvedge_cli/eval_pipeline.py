@@ -22,6 +22,7 @@ def eval_pipeline(
     per_episode: bool,
     json_path: str | None,
     stand_in_encoders: bool = False,
+    record: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``controller`` (policies|expert) with k ``strategy``; print and write the JSON."""
     from edge_service.strategies import StrategyError, parse_strategy
@@ -56,6 +57,7 @@ def eval_pipeline(
     except RuntimeError as exc:
         fail(str(exc))
     out = {"split": split, "seeds": [seeds[0], seeds[-1]], **out}
+    out["k_initial"] = settings.codec.k_initial  # first frames' k for drl/random/greedy
     if stand_in_encoders:
         out["encoders"] = "stand-in (untrained; the expert reads no latent)"
     if coherence_slots != 1:
@@ -70,4 +72,28 @@ def eval_pipeline(
         err=True,
     )
     write_json(out, json_path)
+    if record:
+        record_in_manifest(settings, out)
     return out
+
+
+def record_in_manifest(settings: Any, out: dict[str, Any]) -> list[str]:
+    """Store this evaluation's figures in the evaluated policies' manifest meta under
+    ``eval["<controller>/<strategy>/<preset>/<split>"]`` (same files, same hashes)."""
+    from ugvedge.artifacts import ArtifactStore
+
+    if out["controller"] != "policies":
+        return []
+    store = ArtifactStore(settings.paths.models_dir)
+    names = settings.edge.policy_artifacts
+    pis = ["pi1", "pi2"] + (["pi3"] if out["strategy"].startswith("drl") else [])
+    key = f"{out['controller']}/{out['strategy']}/{out['lidar_preset']}/{out['split']}"
+    figures = {k: v for k, v in out.items() if k != "per_episode"}
+    done = []
+    for pi in pis:
+        entry = store.entry(names[pi])
+        meta = dict(entry.get("meta", {}))
+        meta.setdefault("eval", {})[key] = figures
+        store.register(names[pi], store.path(names[pi]), entry["kind"], meta)
+        done.append(names[pi])
+    return done

@@ -85,6 +85,7 @@ def plots_command(
     ),
     readme: Annotated[bool, typer.Option("--readme", help="update README's results table")] = False,
     window: Annotated[int, typer.Option("--window", min=1)] = 5,
+    note: Annotated[str, typer.Option("--note", help="README: a line above the table")] = "",
 ) -> None:
     """The paper's Fig. 4a-c, 5, 6 and success-vs-k as PNGs under docs/ (and the README table)."""
     from training.plots import make_figures, results_table, update_readme
@@ -100,6 +101,6 @@ def plots_command(
         update_readme(
             Path("README.md"),
             results_table(jsons),
-            note=f"Generated from {evals}/*.json by `ugvedge plots --readme`.\n\n",
+            note=f"Generated from {evals}/*.json by `ugvedge plots --readme`. {note}\n\n",
         )
         typer.echo("README.md results table updated")

@@ -59,25 +59,31 @@ def test_complete_overtaken_superseded_and_late(tmp_path) -> None:
         p = c.pair("a")
         c.submit(p, "front", rf(0, 0.1), restart=False)
         c.submit(p, "rear", rf(0, 0.2), restart=False)  # complete
-        c.submit(p, "rear", rf(2, 0.4), restart=False)  # rear ahead: pending 2
-        c.submit(p, "front", rf(1, 0.3), restart=False)  # overtaken: answered alone
+        c.submit(p, "rear", rf(2, 0.4), restart=False)  # rear ahead: rear's 1 was lost
+        c.submit(p, "front", rf(1, 0.3), restart=False)  # so slot 1 is answered at once
         c.submit(p, "front", rf(2, 0.5), restart=False)  # completes 2
         c.submit(p, "front", rf(3, 0.6), restart=False)
-        c.submit(p, "front", rf(4, 0.7), restart=False)  # rear's 3 lost: 3 superseded
-        c.submit(p, "rear", rf(3, 0.8), restart=False)  # too late: dropped, refreshes latent
-        c.submit(p, "rear", rf(4, 0.9), restart=False)
-        return c, p, jobs
+        c.submit(p, "front", rf(4, 0.7), restart=False)  # front runs ahead: 3 and 4 wait
+        first = len(jobs)
+        c.submit(p, "rear", rf(3, 0.8), restart=False)  # rear merely slow: 3 completes
+        c.submit(p, "front", rf(5, 0.0), restart=False)
+        c.submit(p, "rear", rf(5, 0.9), restart=False)  # rear's 4 lost: 4 superseded, 5 done
+        c.submit(p, "rear", rf(4, 1.0), restart=False)  # arrives after 5: dropped late
+        return c, p, jobs, first
 
-    c, p, jobs = run(go())
+    c, p, jobs, first = run(go())
+    assert first == 3
     assert summary(jobs) == [
         (0, "complete", ("front", "rear"), 0.1, 0.2),
-        (1, "superseded", ("front",), 0.3, 0.4),  # rear's newest latent
+        (1, "superseded", ("front",), 0.3, 0.4),  # the rear's newest latent
         (2, "complete", ("front", "rear"), 0.5, 0.4),
-        (3, "superseded", ("front",), 0.6, 0.4),
-        (4, "complete", ("front", "rear"), 0.7, 0.9),
+        (3, "complete", ("front", "rear"), 0.6, 0.8),
+        (4, "superseded", ("front",), 0.7, 0.9),
+        (5, "complete", ("front", "rear"), 0.0, 0.9),
     ]
-    assert p.counts["late"] == 2 and p.counts["dropped_late"] == 1 and p.counts["slots"] == 5
-    assert round(float(p.last_latent["rear"][0]), 4) == 0.9
+    assert p.counts["late"] == 2 and p.counts["dropped_late"] == 1 and p.counts["slots"] == 6
+    assert round(float(p.last_latent["rear"][0]), 4) == 1.0
+    assert not p.pending and not p.deadlines
     c.store.close()
 
 
@@ -99,7 +105,7 @@ def test_deadline_uses_prior_then_last_latent(tmp_path) -> None:
         (1, "complete", ("front", "rear"), 0.3, 0.2),
         (2, "deadline", ("front",), 0.4, 0.2),
     ]
-    assert p.counts["late"] == 2 and p.deadline is None
+    assert p.counts["late"] == 2 and not p.deadlines and not p.pending
 
 
 def test_restart_and_end_episode(tmp_path) -> None:

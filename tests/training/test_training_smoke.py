@@ -178,3 +178,44 @@ def test_recorded_scans_relabel_to_the_same_observations(
     assert len(a["obs"]) > 3
     for key in ("obs", "a1", "a2"):
         np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_record_in_manifest(tmp_path: Path, tiny_settings: Settings) -> None:
+    from edge_service.policies import register_untrained_policies
+    from ugvedge.artifacts import ArtifactStore
+    from ugvedge_cli.eval_pipeline import record_in_manifest
+
+    store = ArtifactStore(tmp_path / "models")
+    register_untrained_policies(store, net_arch=[8])
+    sha = store.entry("pi3")["sha256"]
+    s = tiny_settings.model_copy(
+        update={"paths": tiny_settings.paths.model_copy(update={"models_dir": tmp_path / "models"})}
+    )
+    out = {
+        "controller": "policies",
+        "strategy": "drl",
+        "lidar_preset": "light",
+        "split": "evaluation",
+        "success_rate": 0.5,
+        "per_episode": [{}],
+    }
+    assert record_in_manifest(s, out) == ["pi1", "pi2", "pi3"]
+    ev = store.meta("pi3")["eval"]["policies/drl/light/evaluation"]
+    assert ev["success_rate"] == 0.5 and "per_episode" not in ev
+    assert store.entry("pi3")["sha256"] == sha
+
+
+def test_register_refuses_wrong_spaces_and_registers(tmp_path: Path, tiny_settings: Settings):
+    from edge_service.policies import PolicyError, make_untrained_policy
+    from ugvedge.artifacts import ArtifactStore
+    from ugvedge_cli.train_policy_cmd import _register
+
+    s = tiny_settings.model_copy(
+        update={"paths": tiny_settings.paths.model_copy(update={"models_dir": tmp_path / "m"})}
+    )
+    src = make_untrained_policy("pi2", tmp_path / "x.zip", net_arch=[8])
+    with pytest.raises(PolicyError):
+        _register(s, "pi1", src, {})  # pi2's spaces are not pi1's
+    dst = _register(s, "pi2", src, {"seed": 3})
+    assert Path(dst) == tmp_path / "m" / "pi2.zip"
+    assert ArtifactStore(tmp_path / "m").meta("pi2")["seed"] == 3
