@@ -8,7 +8,21 @@ import typer
 
 from ugvedge import __version__
 from ugvedge.config import parse_assignments
-from ugvedge_cli import bench, config_cmd
+from ugvedge_cli import (
+    bench,
+    config_cmd,
+    edge_cmd,
+    eval_cmd,
+    health_cmd,
+    loadtest,
+    proxy_cmd,
+    render_cmd,
+    sweep_cmd,
+    train_cmd,
+    ugv_cmd,
+    up,
+    world_cmd,
+)
 
 app = typer.Typer(
     name="ugvedge",
@@ -51,19 +65,18 @@ def main(
 
 app.add_typer(config_cmd.app, name="config")
 app.add_typer(bench.app, name="bench")
-app.add_typer(__import__("ugvedge_cli.train_cmd", fromlist=["app"]).app, name="train")
-app.command("world")(__import__("ugvedge_cli.world_cmd", fromlist=["world"]).world)
-app.command("proxy")(__import__("ugvedge_cli.proxy_cmd", fromlist=["proxy"]).proxy)
-app.command("edge")(__import__("ugvedge_cli.edge_cmd", fromlist=["edge"]).edge)
-app.command("eval")(__import__("ugvedge_cli.eval_cmd", fromlist=["eval"]).eval_command)
-app.command("render")(__import__("ugvedge_cli.render_cmd", fromlist=["r"]).render_command)
-app.command("sweep")(__import__("ugvedge_cli.sweep_cmd", fromlist=["s"]).sweep_command)
-app.command("plots")(__import__("ugvedge_cli.sweep_cmd", fromlist=["s"]).plots_command)
-app.command("ugv")(__import__("ugvedge_cli.ugv_cmd", fromlist=["ugv"]).ugv)
-app.command("up")(__import__("ugvedge_cli.up", fromlist=["up"]).up)
-app.command("health")(__import__("ugvedge_cli.health_cmd", fromlist=["h"]).health)
-app.command("loadtest")(__import__("ugvedge_cli.loadtest", fromlist=["x"]).loadtest)
-
+app.add_typer(train_cmd.app, name="train")
+app.command("world")(world_cmd.world)
+app.command("proxy")(proxy_cmd.proxy)
+app.command("edge")(edge_cmd.edge)
+app.command("eval")(eval_cmd.eval_command)
+app.command("render")(render_cmd.render_command)
+app.command("sweep")(sweep_cmd.sweep_command)
+app.command("plots")(sweep_cmd.plots_command)
+app.command("ugv")(ugv_cmd.ugv)
+app.command("up")(up.up)
+app.command("health")(health_cmd.health)
+app.command("loadtest")(loadtest.loadtest)
 
 if __name__ == "__main__":
     app()

@@ -17,11 +17,8 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-import torch
 import typer
 
-from ugv_client.encoder import EncoderCheckpointError, OnboardEncoder
-from ugv_client.scan_preprocess import ScanError
 from ugvedge.config import ROLES
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
@@ -128,6 +125,11 @@ def bench_encode(
     if role not in ROLES:
         fail(f"--role must be one of {ROLES}, got {role!r}")
     n_threads = threads or settings.encoder.torch_threads
+    import torch  # heavy: imported when the benchmark runs, not when the CLI starts
+
+    from ugv_client.encoder import EncoderCheckpointError, OnboardEncoder
+    from ugv_client.scan_preprocess import ScanError
+
     torch.set_num_threads(n_threads)
     path = scans_path or settings.paths.models_dir / SAMPLE_SCANS
     recorded, key = load_recorded_scan(path, role, scan_key)
