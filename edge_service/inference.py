@@ -49,7 +49,7 @@ def infer_batch(
         pi3_k = {i: (int(ks[n, 0]), int(ks[n, 1])) for n, i in enumerate(drl)}
     for i, job in enumerate(jobs):
         job.commands = {
-            "front": front_command(a1[i], sim),
+            "front": front_command(a1[i], sim, job.slot),
             "rear": rear_command(a2[i], sim),
         }
         job.next_k = job.strategy.choose(

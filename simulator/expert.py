@@ -6,7 +6,8 @@ is feasible in this physics and to serve as teacher and baseline.
 
 * **Front UGV.** The layout's centreline route, corners rounded with circular fillets (radius up
   to ``SimSettings.route_fillet_radius_m``, so the hinges stay inside +-30 deg; simulator/route.py),
-  followed by pure pursuit at the constant ``v_front_mps``; angular speed clipped to
+  followed by pure pursuit at ``v_front_mps`` after the soft start of
+  ``ugvedge.observation.front_speed_mps`` (the edge commands the same speed); angular speed clipped to
   ``w_max_radps``.
 * **Rear UGV.** "Mirror" steering: turn so its hinge angle mirrors the front's (``q_r = -q_f``),
   which puts both UGVs on the same circle in a steady turn, so the rear tracks the front's path
@@ -29,6 +30,7 @@ from simulator.robot import wrap
 from simulator.route import RouteTracker
 from simulator.world import PrivilegedState
 from ugvedge.config import SimSettings
+from ugvedge.observation import front_speed_mps
 
 
 @dataclass(frozen=True)
@@ -70,7 +72,7 @@ class ExpertController:
         sim, pr = self.sim, self.params
         delay = pr.delay_s if delay_s is None else max(0.0, float(delay_s))
         f, r = state.front, state.rear
-        v_f = sim.v_front_mps
+        v_f = front_speed_mps(state.slot, sim)
         # front: pure pursuit from the pose predicted at the command's apply time
         x, y, yaw = f.x, f.y, f.yaw
         if delay > 0.0:

@@ -186,13 +186,15 @@ class PairControlEnv(_PairEnv):
         a = np.asarray(action, dtype=np.float32).reshape(-1)
         commands = dict(expert_cmd)
         if self.controlled == "front":
-            commands["front"] = front_command(a, sim)
+            commands["front"] = front_command(a, sim, fr.slot)
         else:
             commands["rear"] = rear_command(a, sim)
         other = "rear" if self.controlled == "front" else "front"
         if callable(self.partner):
             pa = np.asarray(self.partner(obs), dtype=np.float32).reshape(-1)
-            commands[other] = front_command(pa, sim) if other == "front" else rear_command(pa, sim)
+            commands[other] = (
+                front_command(pa, sim, fr.slot) if other == "front" else rear_command(pa, sim)
+            )
         outcome = self.pair.apply(fr, commands)
         st = self.pair.world.state()
         terms = control_rewards(st, self.settings.reward, sim)

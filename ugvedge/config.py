@@ -44,6 +44,12 @@ class SimSettings(BaseModel):
     hw_v_max_mps: float = 2.0
     hw_w_max_radps: float = 2.0
     v_front_mps: float = Field(0.5, description="constant forward speed of the front UGV")
+    front_ramp_slots: int = Field(
+        20,
+        ge=0,
+        description="soft start: the front's speed ramps to v_front over this many slots"
+        " (0 = none), so the rear's first command, up to T_up late, lands before the gap opens",
+    )
     v_max_mps: float = Field(1.0, gt=0, description="commanded linear speed limit")
     w_max_radps: float = Field(1.0, gt=0, description="commanded angular speed limit")
     goal_distance_scale_m: float = Field(
@@ -209,6 +215,28 @@ class ServiceSettings(BaseModel):
     ugv_scan_source: Literal["grpc", "shm"] = Field(
         "grpc", description="ugv: World.Scan over gRPC, or own rays via PyBullet shared memory"
     )
+    tls_cert_file: Path | None = Field(
+        None,
+        description="PEM certificate (chain) the gRPC servers (edge, proxy) present; with "
+        "tls_key_file it turns TLS on for them. None = plaintext gRPC (the default)",
+    )
+    tls_key_file: Path | None = Field(None, description="PEM private key of tls_cert_file")
+    tls_ca_file: Path | None = Field(
+        None,
+        description="PEM CA bundle gRPC clients (UGVs, the proxy's upstream, health probes) "
+        "verify the server against; set = clients connect with TLS. None = plaintext",
+    )
+    tls_server_name: str | None = Field(
+        None,
+        description="name the clients check the server certificate for, if it is not the "
+        "target host (gRPC ssl_target_name_override)",
+    )
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> ServiceSettings:
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ValueError("service.tls_cert_file and service.tls_key_file go together")
+        return self
 
 
 class EdgeSettings(BaseModel):
@@ -218,7 +246,21 @@ class EdgeSettings(BaseModel):
     batch_window_ms: float = Field(2.0, ge=0, description="micro-batching window for inference")
     default_strategy: str = "drl"
     greedy_threshold_db: float = Field(0.0, description="greedy: full k above, k_min below")
-    admin_token: str | None = Field(None, description="bearer token for admin mutations")
+    admin_token: str | None = Field(
+        None,
+        description="bearer token for admin mutations; None: generated at first start, stored "
+        "in <db_path>.admin_token (mode 600) and printed once",
+    )
+    admin_https: bool = Field(
+        False,
+        description="serve the admin API over HTTPS with service.tls_cert_file/tls_key_file",
+    )
+    ugv_lost_abort_s: float = Field(
+        10.0,
+        gt=0,
+        description="a UGV whose Control stream is gone this long mid-episode: the episode is "
+        "stored as aborted (its partner is told to stop at once)",
+    )
     torch_threads: int = 1
     batched: bool = Field(True, description="one forward per policy per batch (False: per slot)")
     max_batch: int = Field(1024, gt=0, description="most slots in one inference batch")

@@ -15,7 +15,7 @@ Normalization:
 
 Actions: normalized actions in [0, 1] (clipped when outside; NaN refused) map linearly to
 angular [-w_max, w_max] and linear [0, v_max] (``sim.w_max_radps``, ``sim.v_max_mps``); the
-front UGV drives at the constant ``sim.v_front_mps``.
+front UGV drives at the constant ``sim.v_front_mps`` after a soft start (``front_speed_mps``).
 """
 
 from __future__ import annotations
@@ -147,12 +147,28 @@ def _actions01(action01: float | Sequence[float] | np.ndarray, n: int) -> np.nda
     return np.clip(a, 0.0, 1.0)
 
 
+def front_speed_mps(slot: int | None, sim: SimSettings) -> float:
+    """The front UGV's commanded forward speed in ``slot``: v_front after a soft start.
+
+    Why: the two UGVs' first commands land T_up after the first scan, and at -30 dB a full frame
+    takes ~170 ms while the partner's may take ~2 ms. A front that sets off at full speed opens
+    the clamp by ~8 cm before the rear moves (the box falls in 14-20% of episodes at k = 127);
+    ramping over ``sim.front_ramp_slots`` keeps that gap to millimetres. ``slot=None``: cruise.
+    """
+    n = int(sim.front_ramp_slots)
+    if slot is None or n <= 0:
+        return float(sim.v_front_mps)
+    if slot < 0:
+        raise ValueError(f"slot must be >= 0, got {slot}")
+    return float(sim.v_front_mps) * min(1.0, (int(slot) + 1) / n)
+
+
 def front_command(
-    action01: float | Sequence[float] | np.ndarray, sim: SimSettings
+    action01: float | Sequence[float] | np.ndarray, sim: SimSettings, slot: int | None = None
 ) -> tuple[float, float]:
-    """pi1's action in [0, 1] -> (linear = v_front, angular in [-w_max, w_max])."""
+    """pi1's action in [0, 1] -> (linear = front_speed_mps(slot), angular in [-w_max, w_max])."""
     (a,) = _actions01(action01, 1)
-    return float(sim.v_front_mps), float((2.0 * a - 1.0) * sim.w_max_radps)
+    return front_speed_mps(slot, sim), float((2.0 * a - 1.0) * sim.w_max_radps)
 
 
 def rear_command(action01: Sequence[float] | np.ndarray, sim: SimSettings) -> tuple[float, float]:

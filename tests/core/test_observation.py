@@ -15,6 +15,7 @@ from ugvedge.observation import (
     K_OBS_DIM,
     control_observation,
     front_command,
+    front_speed_mps,
     k_observation,
     normalize_gain_db,
     normalize_goal,
@@ -98,6 +99,7 @@ def test_front_command_endpoints() -> None:
     assert front_command(1.0, SIM) == (SIM.v_front_mps, SIM.w_max_radps)
     assert front_command(np.array([0.5]), SIM) == (SIM.v_front_mps, 0.0)
     assert front_command(7.0, SIM) == front_command(1.0, SIM)  # clipped
+    assert front_command(0.5, SIM, slot=SIM.front_ramp_slots - 1) == (SIM.v_front_mps, 0.0)
     assert front_command(-3.0, SIM) == front_command(0.0, SIM)
 
 
@@ -118,3 +120,15 @@ def test_bad_actions_refused() -> None:
         front_command([0.1, 0.2], SIM)
     with pytest.raises(ValueError, match="x_front and x_rear"):
         control_observation(np.zeros(128), np.zeros(127), (1.0, 0.0, 0.0))
+
+
+def test_front_soft_start_ramps_to_cruise() -> None:
+    n = SIM.front_ramp_slots
+    speeds = [front_speed_mps(s, SIM) for s in range(n + 5)]
+    assert speeds[0] == pytest.approx(SIM.v_front_mps / n)
+    assert all(b >= a for a, b in zip(speeds, speeds[1:], strict=False))  # never slows down
+    assert speeds[n - 1 :] == [SIM.v_front_mps] * 6
+    assert front_speed_mps(None, SIM) == SIM.v_front_mps
+    assert front_speed_mps(0, SIM.model_copy(update={"front_ramp_slots": 0})) == SIM.v_front_mps
+    with pytest.raises(ValueError, match="slot"):
+        front_speed_mps(-1, SIM)

@@ -105,6 +105,10 @@ class UgvStream:
     def close(self) -> None:
         self._out.put(None)
 
+    def cancel(self) -> None:
+        """End the RPC abruptly, as a crashed client's connection does."""
+        self._call.cancel()
+
 
 class Ugv:
     """A UGV's session with the edge (real stub on a real channel)."""
@@ -182,7 +186,8 @@ def connect() -> Iterator[Callable[..., dict[str, Ugv]]]:
 @pytest.fixture
 def expected() -> Callable[..., Any]:
     """What the edge must answer for one slot, computed offline from its codecs and policies:
-    ``expected(edge, z_front, k_front, z_rear, k_rear, gains)`` -> (front cmd, rear cmd, ks)."""
+    ``expected(edge, z_front, k_front, z_rear, k_rear, gains, slot)`` -> (front cmd, rear cmd,
+    ks); ``slot`` matters for the front's soft-start speed."""
 
     def _expected(
         edge: EdgeInThread,
@@ -191,6 +196,7 @@ def expected() -> Callable[..., Any]:
         z_rear: np.ndarray,
         k_rear: int,
         gains: tuple[float, float] = (0.0, 0.0),
+        slot: int = 0,
     ) -> Any:
         svc = edge.service
         xf = svc.codecs["front"].decode(z_front, k_front)
@@ -201,7 +207,11 @@ def expected() -> Callable[..., Any]:
             k_observation(xf[None], xr[None], np.array([gains[0]]), np.array([gains[1]]))
         )
         s = svc.settings.sim
-        return front_command(a1[0], s), rear_command(a2[0], s), (int(ks[0, 0]), int(ks[0, 1]))
+        return (
+            front_command(a1[0], s, slot),
+            rear_command(a2[0], s),
+            (int(ks[0, 0]), int(ks[0, 1])),
+        )
 
     return _expected
 

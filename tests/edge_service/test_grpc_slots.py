@@ -10,6 +10,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from ugvedge.observation import front_speed_mps
+
 
 def _payload(f):
     return np.frombuffer(f.payload, dtype="<f4")
@@ -35,7 +37,8 @@ def test_full_slot_one_pair(start_edge, connect, expected) -> None:
     assert (df.next_k, dr.next_k) == exp_k
     assert df.t_up_s == pytest.approx(0.004) and dr.t_up_s == pytest.approx(0.09)
     sim = edge.settings.sim
-    assert df.command.linear_mps == pytest.approx(sim.v_front_mps)
+    assert df.command.linear_mps == pytest.approx(front_speed_mps(0, sim))  # soft start
+    assert 0.0 < front_speed_mps(0, sim) < sim.v_front_mps
     assert abs(df.command.angular_radps) <= sim.w_max_radps
     assert 0.0 <= dr.command.linear_mps <= sim.v_max_mps
 
@@ -67,7 +70,7 @@ def test_deadline_reuses_last_latent(start_edge, connect, expected) -> None:
     assert front.stream.nothing_within(0.1)  # still waiting for the partner
     df, dr = front.stream.recv(), rear.stream.recv()  # both answered at the deadline
     assert df.slot == dr.slot == 1
-    exp_f, exp_r, _ = expected(edge, _payload(ff1), 10, _payload(rf0), 20)
+    exp_f, exp_r, _ = expected(edge, _payload(ff1), 10, _payload(rf0), 20, slot=1)
     assert (df.command.linear_mps, df.command.angular_radps) == pytest.approx(exp_f, abs=1e-6)
     assert (dr.command.linear_mps, dr.command.angular_radps) == pytest.approx(exp_r, abs=1e-6)
     assert dr.t_up_s == 0.0

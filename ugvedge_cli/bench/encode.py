@@ -28,7 +28,8 @@ RESAMPLE_SEED = 0
 
 
 def load_recorded_scan(path: Path, role: str, key: str | None) -> tuple[np.ndarray, str]:
-    """The (N, 3) scan stored under ``key`` (default: the role's name) in a recorded .npz."""
+    """The (N, 3) scan stored under ``key`` in a recorded .npz (default: the role's name, or
+    ``{role}_0``, the first scan of that role that scripts/record_scans.py writes)."""
     if not path.is_file():
         fail(
             f"recorded scans not found: {path} (record real simulator scans with "
@@ -37,7 +38,7 @@ def load_recorded_scan(path: Path, role: str, key: str | None) -> tuple[np.ndarr
     try:
         with np.load(path, allow_pickle=False) as data:
             keys = list(data.keys())
-            name = key or role
+            name = key or (role if role in keys else f"{role}_0")
             if name not in keys:
                 fail(f"{path} has no scan {name!r} (it holds {keys}); choose one with --scan-key")
             scan = np.asarray(data[name])
