@@ -50,7 +50,7 @@ def infer_batch(
     for i, job in enumerate(jobs):
         job.commands = {
             "front": front_command(a1[i], sim, job.slot),
-            "rear": rear_command(a2[i], sim),
+            "rear": rear_command(a2[i], sim, job.slot),
         }
         job.next_k = job.strategy.choose(
             pair_id=job.pair.pair_id, slot=job.slot, gains_db=job.gains_db, pi3_k=pi3_k.get(i)

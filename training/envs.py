@@ -44,13 +44,17 @@ PAIR_CONTROL_ID = "ugvedge/PairControl-v0"
 K_SELECT_ID = "ugvedge/KSelect-v0"
 
 
-def expert_action01(commands: dict[str, tuple[float, float]], sim: Any) -> dict[str, np.ndarray]:
-    """Commands {role: (linear, angular)} -> the policies' [0, 1] actions: the inverse of
-    ugvedge.observation.front_command / rear_command (clipped to [0, 1])."""
+def expert_action01(
+    commands: dict[str, tuple[float, float]], sim: Any, slot: int | None = None
+) -> dict[str, np.ndarray]:
+    """Commands {role: (linear, angular)} of ``slot`` -> the policies' [0, 1] actions: the
+    inverse of ugvedge.observation.front_command / rear_command (clipped to [0, 1])."""
+    from ugvedge.observation import rear_action01
+
     wf = commands["front"][1]
     lin_r, wr = commands["rear"]
     a1 = np.clip([(wf / sim.w_max_radps + 1.0) / 2.0], 0.0, 1.0)
-    a2 = np.clip([(wr / sim.w_max_radps + 1.0) / 2.0, lin_r / sim.v_max_mps], 0.0, 1.0)
+    a2 = rear_action01(lin_r, wr, sim, slot)
     return {"front": a1.astype(np.float32), "rear": a2.astype(np.float32)}
 
 
@@ -182,18 +186,20 @@ class PairControlEnv(_PairEnv):
         sim = self.pair.sim
         obs = self._obs()
         expert_cmd = self.pair.expert_commands(fr, self.expert())
-        labels = expert_action01(expert_cmd, sim)
+        labels = expert_action01(expert_cmd, sim, fr.slot)
         a = np.asarray(action, dtype=np.float32).reshape(-1)
         commands = dict(expert_cmd)
         if self.controlled == "front":
             commands["front"] = front_command(a, sim, fr.slot)
         else:
-            commands["rear"] = rear_command(a, sim)
+            commands["rear"] = rear_command(a, sim, fr.slot)
         other = "rear" if self.controlled == "front" else "front"
         if callable(self.partner):
             pa = np.asarray(self.partner(obs), dtype=np.float32).reshape(-1)
             commands[other] = (
-                front_command(pa, sim, fr.slot) if other == "front" else rear_command(pa, sim)
+                front_command(pa, sim, fr.slot)
+                if other == "front"
+                else rear_command(pa, sim, fr.slot)
             )
         outcome = self.pair.apply(fr, commands)
         st = self.pair.world.state()

@@ -199,7 +199,7 @@ def _rollout(args: tuple[int, int, float, int, bool]) -> dict[str, Any]:
     outcome = None
     while outcome is None:
         cmd_e = pair.expert_commands(frames, _W["expert"])
-        lab = expert_action01(cmd_e, pair.sim)
+        lab = expert_action01(cmd_e, pair.sim, frames.slot)
         if scan_mode:
             st = frames.state
             rec["slot"].append(frames.slot)

@@ -51,6 +51,9 @@ class SimSettings(BaseModel):
         " (0 = none), so the rear's first command, up to T_up late, lands before the gap opens",
     )
     v_max_mps: float = Field(1.0, gt=0, description="commanded linear speed limit")
+    rear_dv_max_mps: float = Field(
+        0.5, gt=0, description="pi2's linear action: +- this around the front's commanded speed"
+    )
     w_max_radps: float = Field(1.0, gt=0, description="commanded angular speed limit")
     goal_distance_scale_m: float = Field(
         20.0, gt=0, description="observation: goal distance / this, clipped to [0, 1]"

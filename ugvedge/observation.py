@@ -14,8 +14,9 @@ Normalization:
   same scale and saturate outside the level range.
 
 Actions: normalized actions in [0, 1] (clipped when outside; NaN refused) map linearly to
-angular [-w_max, w_max] and linear [0, v_max] (``sim.w_max_radps``, ``sim.v_max_mps``); the
-front UGV drives at the constant ``sim.v_front_mps`` after a soft start (``front_speed_mps``).
+angular [-w_max, w_max] (``sim.w_max_radps``); the front UGV drives at the constant
+``sim.v_front_mps`` after a soft start (``front_speed_mps``); the rear's linear action is a
+correction of +-``sim.rear_dv_max_mps`` around that speed, clipped to [0, v_max].
 """
 
 from __future__ import annotations
@@ -171,8 +172,27 @@ def front_command(
     return front_speed_mps(slot, sim), float((2.0 * a - 1.0) * sim.w_max_radps)
 
 
-def rear_command(action01: Sequence[float] | np.ndarray, sim: SimSettings) -> tuple[float, float]:
-    """pi2's action [angular, linear] in [0, 1]^2 -> (linear in [0, v_max], angular in
-    [-w_max, w_max])."""
+def rear_command(
+    action01: Sequence[float] | np.ndarray, sim: SimSettings, slot: int | None = None
+) -> tuple[float, float]:
+    """pi2's action [angular, linear] in [0, 1]^2 -> (linear, angular in [-w_max, w_max]).
+
+    Linear = the convoy speed the edge commands the front in this slot (``front_speed_mps``)
+    plus pi2's correction (2 a - 1) * ``sim.rear_dv_max_mps``, clipped to [0, v_max]. Why a
+    correction and not an absolute speed: the convoy speed is the edge's own command, known
+    exactly, while a single LiDAR scan cannot show it (during the soft start it changes every
+    slot); pi2 learns what the scan can show, the spacing and clamp corrections.
+    """
     a_ang, a_lin = _actions01(action01, 2)
-    return float(a_lin * sim.v_max_mps), float((2.0 * a_ang - 1.0) * sim.w_max_radps)
+    lin = front_speed_mps(slot, sim) + (2.0 * a_lin - 1.0) * sim.rear_dv_max_mps
+    lin = min(max(lin, 0.0), sim.v_max_mps)
+    return float(lin), float((2.0 * a_ang - 1.0) * sim.w_max_radps)
+
+
+def rear_action01(
+    linear: float, angular: float, sim: SimSettings, slot: int | None = None
+) -> np.ndarray:
+    """The inverse of ``rear_command`` (clipped to [0, 1]): [angular, linear] action."""
+    a_ang = (float(angular) / sim.w_max_radps + 1.0) / 2.0
+    a_lin = ((float(linear) - front_speed_mps(slot, sim)) / sim.rear_dv_max_mps + 1.0) / 2.0
+    return np.clip(np.array([a_ang, a_lin], dtype=np.float64), 0.0, 1.0)

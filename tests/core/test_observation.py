@@ -20,6 +20,7 @@ from ugvedge.observation import (
     normalize_gain_db,
     normalize_goal,
     observation_bounds,
+    rear_action01,
     rear_command,
 )
 
@@ -105,10 +106,19 @@ def test_front_command_endpoints() -> None:
 
 def test_rear_command_endpoints() -> None:
     # action = [angular, linear]; result = (linear, angular)
-    assert rear_command([0.0, 0.0], SIM) == (0.0, -SIM.w_max_radps)
-    assert rear_command(np.array([1.0, 1.0]), SIM) == (SIM.v_max_mps, SIM.w_max_radps)
-    assert rear_command([0.5, 0.25], SIM) == (0.25 * SIM.v_max_mps, 0.0)
-    assert rear_command([2.0, -1.0], SIM) == (0.0, SIM.w_max_radps)
+    v, dv = SIM.v_front_mps, SIM.rear_dv_max_mps
+    assert rear_command([0.5, 0.5], SIM) == (v, 0.0)  # no correction: the convoy speed
+    assert rear_command([0.0, 0.0], SIM) == (max(v - dv, 0.0), -SIM.w_max_radps)
+    assert rear_command(np.array([1.0, 1.0]), SIM) == (min(v + dv, SIM.v_max_mps), SIM.w_max_radps)
+    assert rear_command([0.5, 0.75], SIM) == pytest.approx((v + dv / 2, 0.0))
+    assert rear_command([2.0, -1.0], SIM) == (max(v - dv, 0.0), SIM.w_max_radps)
+    # during the soft start the correction is around the front's ramped speed
+    assert rear_command([0.5, 0.5], SIM, slot=0) == (front_speed_mps(0, SIM), 0.0)
+    assert rear_command([0.5, 0.0], SIM, slot=0) == (0.0, 0.0)  # clipped at standstill
+    for slot in (0, 5, None):
+        for lin, ang in ((0.3, 0.2), (0.45, -0.5)):  # within +-dv of the convoy speed
+            a = rear_action01(lin, ang, SIM, slot)
+            assert rear_command(a, SIM, slot) == pytest.approx((lin, ang))
 
 
 def test_bad_actions_refused() -> None:

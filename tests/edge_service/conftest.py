@@ -209,7 +209,7 @@ def expected() -> Callable[..., Any]:
         s = svc.settings.sim
         return (
             front_command(a1[0], s, slot),
-            rear_command(a2[0], s),
+            rear_command(a2[0], s, slot),
             (int(ks[0, 0]), int(ks[0, 1])),
         )
 
