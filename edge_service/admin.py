@@ -16,7 +16,10 @@ from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Annotated, Literal
 
-from fastapi import Depends, FastAPI, HTTPException, Path, Query, Response
+from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field
@@ -76,6 +79,9 @@ class Stats(BaseModel):
     success_rate: float | None
     success_rate_ci95: tuple[float, float] = Field(description="Wilson score interval")
     failure_reasons: dict[str, int]
+    aborted: int = Field(description="episodes stored as aborted (a UGV lost mid-episode); "
+                         "not in episodes or the success rate")  # fmt: skip
+    aborted_reasons: dict[str, int]
     k: dict[str, KStats]
     t_up_s: TUpStats
     frames: FrameCounts
@@ -166,6 +172,17 @@ def _parse_since(since: str | None) -> float | None:
         ) from None
 
 
+def _printable(value: object) -> object:
+    """``value`` with every bytes object decoded (undecodable bytes replaced)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", errors="replace")
+    if isinstance(value, dict):
+        return {k: _printable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_printable(v) for v in value]
+    return value
+
+
 def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
     """The admin app bound to one running ``EdgeService``."""
 
@@ -181,6 +198,16 @@ def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
         description="Statistics, pairs, episodes and k strategies of one edge server.",
         lifespan=lifespan,
     )
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        """422 with the validation errors. FastAPI's own handler echoes the raw input and
+        fails (500) on a body that is not UTF-8 (found by tests/edge_service/test_admin_fuzz.py);
+        bytes are shown with their undecodable parts replaced instead."""
+        return JSONResponse(
+            status_code=422,
+            content={"detail": jsonable_encoder(_printable(exc.errors()))},
+        )
 
     def require_token(
         cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],

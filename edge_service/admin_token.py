@@ -2,7 +2,8 @@
 
 A generated token is written with 0600 permissions (created with O_EXCL, so two servers
 starting at once cannot both write one) and logged as created exactly once; later starts read
-it back. The token itself is never logged: read it from the file.
+it back. The token itself is never logged: ``ugvedge edge`` prints it once, to its own stderr,
+when it creates it; afterwards read it from the file.
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ def token_path(db_path: Path) -> Path:
     return db_path.with_name(db_path.name + ".admin_token")
 
 
-def resolve_admin_token(configured: str | None, db_path: Path) -> str:
-    """The configured token, else the stored one, else a new one stored at ``token_path``."""
+def resolve_admin_token(configured: str | None, db_path: Path) -> tuple[str, bool]:
+    """(token, created): the configured token, else the stored one, else a new one stored at
+    ``token_path`` (created=True: the caller shows it once to whoever started the edge)."""
     if configured:
-        return configured
+        return configured, False
     path = token_path(db_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(32)
@@ -39,7 +41,7 @@ def resolve_admin_token(configured: str | None, db_path: Path) -> str:
             raise RuntimeError(
                 f"admin token file {path} is empty; delete it to regenerate"
             ) from None
-        return stored
+        return stored, False
     with os.fdopen(fd, "w") as fh:
         fh.write(token + "\n")
     log.warning(
@@ -47,4 +49,4 @@ def resolve_admin_token(configured: str | None, db_path: Path) -> str:
         "<token>' to change strategies",
         path,
     )
-    return token
+    return token, True

@@ -77,7 +77,8 @@ class EdgeInThread:
 
     @property
     def admin_url(self) -> str:
-        return f"http://{self.settings.service.host}:{self.server.admin_port}"
+        scheme = "https" if self.settings.edge.admin_https else "http"
+        return f"{scheme}://{self.settings.service.host}:{self.server.admin_port}"
 
     @property
     def service(self) -> Any:

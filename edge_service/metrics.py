@@ -140,9 +140,8 @@ class EdgeMetrics:
         self.sent_by_role = {r: self.downlinks_sent.labels(r) for r in roles}
         self.k_by_role = {r: self.k.labels(r) for r in roles}
         self.t_up_by_role = {r: self.t_up.labels(r) for r in roles}
-        self.slots_by_path = {
-            p: self.slots_processed.labels(p) for p in ("complete", "deadline", "superseded")
-        }
+        paths = ("complete", "deadline", "superseded", "lost")
+        self.slots_by_path = {p: self.slots_processed.labels(p) for p in paths}
 
 
 class LatencyRing:

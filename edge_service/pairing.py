@@ -15,6 +15,15 @@ is *dropped late* (counted; its latent still becomes the role's newest). Both ro
 downlink for every processed slot, so a UGV whose frame was late still gets a command in
 lock-step; a client therefore takes the downlink with the newest slot >= its own as its answer.
 
+A role whose Control stream is gone (the UGV died, or its link did; not a stream the edge ended
+itself for a refused frame, whose UGV reopens at once) is *lost* until its UGV attaches a new
+stream: from then on its partner's slots are answered with ``stop`` downlinks (the partner
+commands zero velocity instead of driving beside a robot that is not there) — at the slot
+deadline while the loss is younger than ``slot_deadline_s`` (both UGVs of a pair reconnect
+after a proxy or edge outage, one a little before the other: the first one's slot waits for the
+second as usual), at once after that. If it stays lost ``lost_abort_s`` mid-episode,
+``on_abort`` is called (the service stores the episode as aborted).
+
 The coordinator does no inference: it hands ``SlotJob``s to the batcher and turns the batcher's
 results into downlinks (``finish``).
 """
@@ -121,6 +130,10 @@ class PairState:
         }
     )
     last_seen: float | None = None
+    lost: dict[str, float] = field(default_factory=dict)  # role -> monotonic time its stream went
+    abort_timers: dict[str, asyncio.TimerHandle] = field(default_factory=dict)
+    aborted_episode_id: int | None = None  # this episode was stored as aborted (no restart since)
+    aborting: bool = False
 
     @property
     def pending_slot(self) -> int | None:
@@ -141,6 +154,8 @@ class PairCoordinator:
         metrics: EdgeMetrics,
         default_strategy: Callable[[str], KStrategy],
         initial_k: Callable[[KStrategy], int],
+        lost_abort_s: float = 10.0,
+        on_abort: Callable[[PairState, list[str]], None] | None = None,
     ) -> None:
         self.priors = priors
         self.slot_deadline_s = slot_deadline_s
@@ -149,6 +164,8 @@ class PairCoordinator:
         self.metrics = metrics
         self.default_strategy = default_strategy
         self.initial_k = initial_k
+        self.lost_abort_s = lost_abort_s
+        self.on_abort = on_abort
         self.pairs: dict[str, PairState] = {}
 
     # -- pairs and streams ---------------------------------------------------------------------
@@ -170,14 +187,56 @@ class PairCoordinator:
             old.abort(
                 grpc.StatusCode.ABORTED, "superseded by a newer Control stream for this session"
             )
-        p.channels[ch.session.role] = ch
+        role = ch.session.role
+        p.channels[role] = ch
+        if p.lost.pop(role, None) is not None:
+            log.info("pair %s: %s UGV is back", p.pair_id, role)
+        timer = p.abort_timers.pop(role, None)
+        if timer is not None:
+            timer.cancel()
 
-    def detach(self, ch: StreamChannel) -> None:
+    def rejoined(self, pair_id: str, role: str) -> None:
+        """A lost role's UGV joined again: its stream follows, so its partner's slots wait for
+        it (slot deadline) again instead of being stopped at once."""
+        p = self.pairs.get(pair_id)
+        if p is not None and role in p.lost:
+            p.lost[role] = time.monotonic()
+
+    def detach(self, ch: StreamChannel, *, lost: bool = True) -> None:
+        """``ch`` ended. ``lost``: its UGV is gone (not a stream the edge refused itself)."""
         if ch.session is None:
             return
+        role = ch.session.role
         p = self.pairs.get(ch.session.pair_id)
-        if p is not None and p.channels.get(ch.session.role) is ch:
-            p.channels[ch.session.role] = None
+        if p is None or p.channels.get(role) is not ch:
+            return
+        p.channels[role] = None
+        if not lost:
+            return
+        p.lost[role] = time.monotonic()
+        if p.episode.frames:
+            log.warning(
+                "pair %s: the %s UGV's stream is gone mid-episode; its partner is told to stop",
+                p.pair_id,
+                role,
+            )
+            self._arm_abort(p, role)
+        self._advance(p)  # slots waiting for the lost role: answered now (stop)
+
+    def _arm_abort(self, p: PairState, role: str) -> None:
+        old = p.abort_timers.pop(role, None)
+        if old is not None:
+            old.cancel()
+        p.abort_timers[role] = asyncio.get_running_loop().call_later(
+            self.lost_abort_s, self._lost_timeout, p, role
+        )
+
+    def _lost_timeout(self, p: PairState, role: str) -> None:
+        p.abort_timers.pop(role, None)
+        if p.aborting or p.aborted_episode_id is not None:
+            return  # this episode is already stored as aborted (until the next one starts)
+        if role in p.lost and p.episode.frames and self.on_abort is not None:
+            self.on_abort(p, sorted(p.lost))
 
     def count(self, p: PairState, role: str, kind: str) -> None:
         p.counts[kind] += 1
@@ -189,9 +248,13 @@ class PairCoordinator:
         p.last_seen = time.time()
         p.counts["frames"] += 1
         p.episode.frames += 1
+        for lost in p.lost:  # a UGV left between episodes (or before its partner's frame came)
+            if lost not in p.abort_timers:
+                self._arm_abort(p, lost)
         if restart:  # the role's slot clock went back to 0: a new episode ...
             if role in p.restarted or not p.restarted:
                 self.end_episode(p)  # ... unless the partner already started it
+                p.aborted_episode_id = None
             p.restarted.add(role)
             p.last_slot[role] = rf.slot
         p.last_slot[role] = max(p.last_slot[role], rf.slot)
@@ -218,15 +281,21 @@ class PairCoordinator:
             if len(frames) == len(ROLES):
                 self._pop_and_process(p, slot, "complete")
                 continue
-            for r in ROLES:  # every missing role has moved past this slot: its frame is lost
-                if r not in frames and p.last_slot[r] <= slot:
+            # every missing role has moved past this slot (its frame is lost) or is long gone
+            for r in ROLES:
+                if r not in frames and p.last_slot[r] <= slot and not self._long_lost(p, r):
                     break
             else:
-                self._pop_and_process(p, slot, "superseded")
+                missing_lost = any(r not in frames and r in p.lost for r in ROLES)
+                self._pop_and_process(p, slot, "lost" if missing_lost else "superseded")
                 continue
             # the oldest waits for its partner; a newer complete slot would supersede it, but
             # roles' slots increase, so a complete newer slot implies the loop above went on
             return
+
+    def _long_lost(self, p: PairState, role: str) -> bool:
+        since = p.lost.get(role)
+        return since is not None and time.monotonic() - since >= self.slot_deadline_s
 
     def flush(self, p: PairState) -> None:
         """Answer every pending slot now (episode over, restart, shutdown)."""
@@ -306,6 +375,10 @@ class PairCoordinator:
             ep.started_at = time.time()
         ep.slots += 1
         self.metrics.slots_by_path[path].inc()
+        if p.lost:  # a UGV of this pair is gone: nobody drives beside it
+            job.error = f"partner lost: the {'+'.join(sorted(p.lost))} UGV has no Control stream"
+            self.finish(job)
+            return
         self.dispatch(job)
 
     def _record_frame(self, p: PairState, role: str, rf: RoleFrame) -> None:

@@ -26,14 +26,15 @@ from grpc_reflection.v1alpha import reflection
 
 from edge_service.admin import create_admin_app
 from edge_service.admin_token import resolve_admin_token
-from edge_service.grpc_api import EdgeOffloadServicer
+from edge_service.grpc_api import EdgeOffloadServicer, add_to_server
 from edge_service.metrics import EdgeMetrics
 from edge_service.policies import PolicySet
 from edge_service.service import EdgeService
 from edge_service.store import EdgeStore
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import Settings
-from ugvedge.v1 import edge_pb2, edge_pb2_grpc
+from ugvedge.tls import add_port
+from ugvedge.v1 import edge_pb2
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +99,8 @@ class EdgeServer:
         self._uvicorn_task: asyncio.Task[None] | None = None
         self._stopped = asyncio.Event()
         self._stopping = False
+        self.admin_token_created = False
+        self.new_admin_token: str | None = None
 
     async def start(self) -> None:
         """Bind both ports first (a taken port fails before anything runs), then start the
@@ -107,8 +110,8 @@ class EdgeServer:
         server = grpc.aio.server(options=grpc_server_options(s))
         address = f"{s.service.host}:{s.service.edge_port}"
         try:
-            self.grpc_port = server.add_insecure_port(address)
-        except RuntimeError as exc:
+            self.grpc_port = add_port(server, address, s)
+        except (RuntimeError, ValueError) as exc:
             sock.close()
             raise OSError(f"cannot bind the edge gRPC port {address}: {exc}") from exc
         self.admin_port = sock.getsockname()[1]
@@ -130,7 +133,7 @@ class EdgeServer:
             s, codecs=self.codecs, policies=self.policies, store=store, metrics=EdgeMetrics()
         )
         await self.service.start()
-        edge_pb2_grpc.add_EdgeOffloadServicer_to_server(EdgeOffloadServicer(self.service), server)
+        add_to_server(EdgeOffloadServicer(self.service), server)
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         reflection.enable_server_reflection(
@@ -144,8 +147,18 @@ class EdgeServer:
         await server.start()
         self._grpc = server
 
-        token = resolve_admin_token(s.edge.admin_token, s.paths.db_path)
+        token, self.admin_token_created = resolve_admin_token(s.edge.admin_token, s.paths.db_path)
+        if self.admin_token_created:
+            self.new_admin_token = token  # the CLI prints it once; never logged
         app = create_admin_app(self.service, token)
+        tls: dict[str, str] = {}
+        if s.edge.admin_https:
+            if s.service.tls_cert_file is None or s.service.tls_key_file is None:
+                raise ValueError("edge.admin_https needs service.tls_cert_file and tls_key_file")
+            tls = {
+                "ssl_certfile": str(s.service.tls_cert_file),
+                "ssl_keyfile": str(s.service.tls_key_file),
+            }
         config = uvicorn.Config(
             app,
             log_config=None,
@@ -153,6 +166,7 @@ class EdgeServer:
             lifespan="on",
             log_level="warning",
             timeout_graceful_shutdown=2,
+            **tls,  # type: ignore[arg-type]
         )
         self._uvicorn = _EmbeddedUvicorn(config)
         self._uvicorn_task = asyncio.create_task(
@@ -167,9 +181,11 @@ class EdgeServer:
         for name in ("", SERVICE_NAME):
             await self._health.set(name, health_pb2.HealthCheckResponse.SERVING)
         log.info(
-            "edge serving gRPC on %s:%d, admin on http://%s:%d (strategy %s, %s, policies %s)",
+            "edge serving gRPC%s on %s:%d, admin on %s://%s:%d (strategy %s, %s, policies %s)",
+            " (TLS)" if s.service.tls_cert_file else "",
             s.service.host,
             self.grpc_port,
+            "https" if s.edge.admin_https else "http",
             s.service.host,
             self.admin_port,
             s.edge.default_strategy,

@@ -112,8 +112,11 @@ class EdgeService:
             metrics=self.metrics,
             default_strategy=self._strategy_for_new_pair,
             initial_k=lambda s: initial_k(s, settings.codec.k_initial),
+            lost_abort_s=settings.edge.ugv_lost_abort_s,
+            on_abort=self._on_abort,
         )
         self.channels: set[StreamChannel] = set()
+        self._tasks: set[asyncio.Task[Any]] = set()
 
     # -- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -185,6 +188,7 @@ class EdgeService:
         role = self._role(request.role)
         sess = self.sessions.join(request.pair_id, role)
         self.metrics.sessions.set(len(self.sessions))
+        self.pairs.rejoined(request.pair_id, role)
         p = self.pairs.pair(request.pair_id)
         codec = self.codecs[role]
         log.info(
@@ -213,8 +217,10 @@ class EdgeService:
         return ch
 
     def close_stream(self, ch: StreamChannel) -> None:
+        """``ch`` ended: unless the edge refused it (its UGV reopens at once) or is shutting
+        down, its UGV counts as lost (pairing.py)."""
         self.channels.discard(ch)
-        self.pairs.detach(ch)
+        self.pairs.detach(ch, lost=not (ch.refused or self.draining))
         self.metrics.streams.set(len(self.channels))
 
     def handle_frame(self, ch: StreamChannel, frame: edge_pb2.UplinkFrame) -> None:
@@ -311,6 +317,10 @@ class EdgeService:
             t_recv=t_recv,
         )
 
+    def count_undecodable(self, ch: StreamChannel) -> None:
+        """A frame that is not an UplinkFrame at all: invalid, of this stream's session if any."""
+        self._count_rejected(ch.session, Rejected(grpc.StatusCode.INVALID_ARGUMENT, ""))
+
     def _count_rejected(self, sess: Session | None, exc: Rejected) -> None:
         self.metrics.frames_rejected.labels(exc.code.name).inc()
         if sess is None:
@@ -322,6 +332,48 @@ class EdgeService:
         self.pairs.finish(job)
 
     # -- episodes ------------------------------------------------------------------------------
+    def _on_abort(self, p: PairState, lost_roles: list[str]) -> None:
+        """A UGV stayed lost mid-episode: store the episode as ``aborted`` (timer callback)."""
+        if self.draining or p.aborting:
+            return
+        task = asyncio.get_running_loop().create_task(self._abort_episode(p, lost_roles))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _abort_episode(self, p: PairState, lost_roles: list[str]) -> None:
+        reason = "_".join(lost_roles) + "_lost"
+        p.aborting = True
+        try:
+            self.pairs.end_episode(p)  # pending slots answered (stop: a UGV is lost)
+            ep, p.episode = p.episode, type(p.episode)()
+            now = time.time()
+            rec = EpisodeRecord(
+                pair_id=p.pair_id,
+                seed=-1,  # the world's seed reaches the edge only with ReportEpisode
+                strategy=p.strategy.spec,
+                weights=self.policies.weights(),
+                policy_versions=dict(self.policies.versions),
+                outcome="aborted",
+                reason=reason,
+                slots=ep.slots,
+                edge_slots=ep.slots,
+                mean_k_front=ep.mean_k("front"),
+                mean_k_rear=ep.mean_k("rear"),
+                mean_t_up_s=ep.mean_t_up(),
+                sim_time_s=0.0,  # unknown: the world never reported this episode
+                started_at=ep.started_at or now,
+                ended_at=now,
+            )
+            episode_id, _ = await self.store.add_episode(rec, retry_check=False)
+            p.aborted_episode_id = episode_id
+            self.metrics.episodes.labels("aborted").inc()
+            log.warning(
+                "episode %d pair=%s aborted (%s) after %d slots",
+                episode_id, p.pair_id, reason, ep.slots,
+            )  # fmt: skip
+        finally:
+            p.aborting = False
+
     async def report_episode(self, req: edge_pb2.EpisodeReport) -> tuple[int, bool]:
         sess = self.sessions.lookup(req.session_token)
         if sess is None:
@@ -355,6 +407,15 @@ class EdgeService:
         self.pairs.end_episode(p)
         for s in self.sessions.for_pair(sess.pair_id).values():
             s.last_slot = None
+        if p.aborted_episode_id is not None:
+            # the world finished the episode the edge already stored as aborted: once is enough
+            episode_id, p.aborted_episode_id = p.aborted_episode_id, None
+            p.episode = type(p.episode)()
+            log.info(
+                "episode %d pair=%s (aborted) reported %s/%s by the world: not stored again",
+                episode_id, p.pair_id, req.outcome, reason,
+            )  # fmt: skip
+            return episode_id, False
         ep = p.episode
         now = time.time()
         rec = EpisodeRecord(

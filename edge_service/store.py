@@ -495,6 +495,13 @@ def _episode_from_row(r: sqlite3.Row) -> EpisodeRecord:
 
 
 def _summarize(ep_rows: list[tuple[Any, ...]], slot_rows: list[tuple[Any, ...]]) -> dict[str, Any]:
+    # aborted episodes (a UGV was lost, the world never reported an outcome) are not task
+    # outcomes: counted apart, outside the success rate
+    aborted: dict[str, int] = {}
+    for outcome, reason, n in ep_rows:
+        if outcome == "aborted":
+            aborted[reason] = aborted.get(reason, 0) + int(n)
+    ep_rows = [r for r in ep_rows if r[0] != "aborted"]
     episodes = sum(int(n) for _, _, n in ep_rows)
     successes = sum(int(n) for outcome, _, n in ep_rows if outcome == "success")
     reasons: dict[str, int] = {}
@@ -541,6 +548,8 @@ def _summarize(ep_rows: list[tuple[Any, ...]], slot_rows: list[tuple[Any, ...]])
         "success_rate": (successes / episodes) if episodes else None,
         "success_rate_ci95": [lo, hi],
         "failure_reasons": reasons,
+        "aborted": sum(aborted.values()),
+        "aborted_reasons": aborted,
         "k": k_stats,
         "t_up_s": {
             "frames": t_count,

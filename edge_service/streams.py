@@ -57,6 +57,7 @@ class StreamChannel:
         self.last_answered_slot: int | None = None
         self.eof = False
         self.closed = False
+        self.refused = False  # the edge ended it for a refused frame (the UGV is still there)
 
     @property
     def pair_id(self) -> str | None:

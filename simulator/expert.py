@@ -7,8 +7,8 @@ is feasible in this physics and to serve as teacher and baseline.
 * **Front UGV.** The layout's centreline route, corners rounded with circular fillets (radius up
   to ``SimSettings.route_fillet_radius_m``, so the hinges stay inside +-30 deg; simulator/route.py),
   followed by pure pursuit at ``v_front_mps`` after the soft start of
-  ``ugvedge.observation.front_speed_mps`` (the edge commands the same speed); angular speed clipped to
-  ``w_max_radps``.
+  ``ugvedge.observation.front_speed_mps`` (the edge commands the same speed); angular speed
+  clipped to ``w_max_radps``.
 * **Rear UGV.** "Mirror" steering: turn so its hinge angle mirrors the front's (``q_r = -q_f``),
   which puts both UGVs on the same circle in a steady turn, so the rear tracks the front's path
   and the box stays centred; yaw-rate feed-forward from the front. Linear speed: the front's

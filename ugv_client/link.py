@@ -20,6 +20,7 @@ from ugv_client.onboard import OnboardStack
 from ugvedge import __version__
 from ugvedge.config import Settings
 from ugvedge.frames import role_to_proto
+from ugvedge.tls import aio_channel
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -86,9 +87,7 @@ class EdgeLink:
         A codec mismatch is not a link problem: CodecMismatchError goes to the caller."""
         await self.disconnect()
         if self._channel is None:
-            self._channel = grpc.aio.insecure_channel(
-                self.target, options=channel_options(self.settings)
-            )
+            self._channel = aio_channel(self.target, self.settings, channel_options(self.settings))
             self._stub = edge_pb2_grpc.EdgeOffloadStub(self._channel)
         assert self._stub is not None
         try:

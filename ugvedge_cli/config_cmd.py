@@ -32,7 +32,9 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
     out: list[tuple[str, object]] = []
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and v and all(isinstance(x, (int, float, str, bool, list, dict, type(None))) for x in v.values()) and k != "lidar_presets":
+        scalars = (int, float, str, bool, list, dict, type(None))
+        nested = isinstance(v, dict) and v and all(isinstance(x, scalars) for x in v.values())
+        if nested and k != "lidar_presets":
             out.extend(_flatten(v, key + "."))
         else:
             out.append((key, v))

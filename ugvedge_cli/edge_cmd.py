@@ -42,16 +42,42 @@ def edge(
         Path | None,
         typer.Option("--ready-file", help="write {grpc_port, admin_port, pid} here once serving"),
     ] = None,
+    tls_cert: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls-cert", help="PEM server certificate: gRPC over TLS (service.tls_cert_file)"
+        ),
+    ] = None,  # fmt: skip
+    tls_key: Annotated[
+        Path | None, typer.Option("--tls-key", help="PEM key of --tls-cert (service.tls_key_file)")
+    ] = None,
+    admin_https: Annotated[
+        bool,
+        typer.Option(
+            "--admin-https",
+            help="admin API over HTTPS with the same certificate (edge.admin_https)",
+        ),
+    ] = False,  # fmt: skip
 ) -> None:
     """Serve EdgeOffload (gRPC) and the admin API until SIGTERM/SIGINT, then drain gracefully."""
     settings = settings_from(
         ctx,
-        service={"host": host, "edge_port": port, "admin_port": admin_port},
+        service={
+            "host": host,
+            "edge_port": port,
+            "admin_port": admin_port,
+            "tls_cert_file": str(tls_cert) if tls_cert else None,
+            "tls_key_file": str(tls_key) if tls_key else None,
+        },
         paths={
             "models_dir": str(models_dir) if models_dir else None,
             "db_path": str(db) if db else None,
         },
-        edge={"default_strategy": strategy, "batched": False if unbatched else None},
+        edge={
+            "default_strategy": strategy,
+            "batched": False if unbatched else None,
+            "admin_https": True if admin_https else None,
+        },
     )
     import torch
 
@@ -73,6 +99,10 @@ def edge(
         fail(str(exc))
 
     def _ready(server: EdgeServer) -> None:
+        if server.new_admin_token is not None:
+            # shown once, to whoever started the edge (not logged; the file keeps it, mode 600)
+            typer.echo(f"admin token (new, printed once): {server.new_admin_token}", err=True)
+            server.new_admin_token = None
         if ready_file is None:
             return
         info = {"grpc_port": server.grpc_port, "admin_port": server.admin_port, "pid": os.getpid()}
@@ -82,5 +112,5 @@ def edge(
 
     try:
         asyncio.run(serve(settings, codecs=codecs, policies=policies, on_started=_ready))
-    except OSError as exc:
+    except (OSError, ValueError) as exc:
         fail(str(exc))

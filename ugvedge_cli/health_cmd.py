@@ -29,17 +29,25 @@ def check(
     ports = {"world": s.world_port + pair, "edge": s.edge_port, "proxy": s.proxy_port}
     if service not in ports:
         return False, f"unknown service {service!r}; one of {sorted(ports)}"
-    ok, why = _grpc_health(f"{host}:{ports[service]}", GRPC_SERVICE[service], timeout_s)
+    tls = settings if service != "world" else None  # the world is not behind TLS
+    ok, why = _grpc_health(f"{host}:{ports[service]}", GRPC_SERVICE[service], timeout_s, tls)
     if not ok or service != "edge":
         return ok, why
+    if settings.edge.admin_https:
+        return _http_health(f"https://{host}:{s.admin_port}/healthz", timeout_s, s.tls_ca_file)
     return _http_health(f"http://{host}:{s.admin_port}/healthz", timeout_s)
 
 
-def _grpc_health(target: str, name: str, timeout_s: float) -> tuple[bool, str]:
+def _grpc_health(
+    target: str, name: str, timeout_s: float, settings: Settings | None = None
+) -> tuple[bool, str]:
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    with grpc.insecure_channel(target) as channel:
+    from ugvedge.tls import sync_channel
+
+    channel = sync_channel(target, settings) if settings else grpc.insecure_channel(target)
+    with channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(
                 health_pb2.HealthCheckRequest(service=name), timeout=timeout_s
@@ -50,9 +58,12 @@ def _grpc_health(target: str, name: str, timeout_s: float) -> tuple[bool, str]:
     return reply.status == health_pb2.HealthCheckResponse.SERVING, f"{target}: {status}"
 
 
-def _http_health(url: str, timeout_s: float) -> tuple[bool, str]:
+def _http_health(url: str, timeout_s: float, ca_file=None) -> tuple[bool, str]:
+    import ssl
+
+    ctx = ssl.create_default_context(cafile=str(ca_file)) if url.startswith("https") else None
     try:
-        with urllib.request.urlopen(url, timeout=timeout_s) as resp:  # noqa: S310 - local URL
+        with urllib.request.urlopen(url, timeout=timeout_s, context=ctx) as resp:  # noqa: S310
             body = json.loads(resp.read())
     except (urllib.error.URLError, OSError, ValueError) as exc:
         return False, f"{url}: {exc}"

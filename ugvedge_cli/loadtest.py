@@ -6,6 +6,10 @@
 --mode sim: N real worlds and 2N real UGV client processes (`ugvedge up`'s commands) for
   --duration seconds; the lock-step worlds run as fast as the machine allows, so the achieved
   slot rate is reported instead of --rate.
+--mode replay --sim-pairs M: the soak: M real sim pairs (worlds + UGV processes) run beside the
+  replay pairs, all through the proxy; both groups' frames are counted (lost = sent - answered,
+  the sim UGVs' frame in flight at the stop excepted), and the edge's resident memory is read
+  at the start and the end of the measured window (`edge_rss_mb`).
 The edge (and with --through-proxy the proxy) are started here as child processes with the same
 commands `ugvedge up` uses. Without trained artifacts the edge serves stand-ins (untrained PPO,
 synthetic codecs): their cost is the same, the JSON says so. Edge/proxy CPU from /proc.
@@ -46,6 +50,19 @@ def _cpu_seconds(pid: int) -> float | None:
         return None
 
 
+def _rss_mb(pid: int | None) -> float | None:
+    """Resident set size of a process from /proc (None once it is gone)."""
+    if not pid:
+        return None
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return round(int(line.split()[1]) / 1024.0, 1)
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 def _pct_ms(values: list[float], q: float) -> float | None:
     if not values:
         return None
@@ -82,6 +99,15 @@ def loadtest(
     clients: Annotated[int, typer.Option("--clients", min=1, help="replay processes")] = 2,
     client_nice: Annotated[int, typer.Option("--client-nice", min=0, max=19)] = 10,
     seed: Annotated[int, typer.Option("--seed")] = 0,
+    sim_pairs: Annotated[
+        int,
+        typer.Option(
+            "--sim-pairs",
+            min=0,
+            help="replay mode: also run this many real sim pairs "
+            "(worlds + UGV processes), everything through the proxy (the soak)",
+        ),
+    ] = 0,  # fmt: skip
     json_path: Annotated[str | None, typer.Option("--json", help="result (- = stdout)")] = None,
 ) -> None:
     """Load-test one edge with N pairs: frames sent/answered/lost, slot round trip, edge CPU."""
@@ -95,6 +121,10 @@ def loadtest(
         fail(f"--mode must be replay or sim, got {mode!r}")
     if warmup >= duration:
         fail("--warmup must be shorter than --duration")
+    if sim_pairs and mode != "replay":
+        fail("--sim-pairs is for --mode replay (--mode sim runs only sim pairs)")
+    if sim_pairs:
+        through_proxy = True
     run_dir = Path(s.paths.runs_dir) / "loadtest" / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
     stand_ins: list[str] = []
@@ -105,8 +135,8 @@ def loadtest(
         stand_ins = prepare_stand_in_models(s, run_dir / "stand_in_models", seed=seed)
         models_dir = run_dir / "stand_in_models"
     opts = StackOptions(
-        pairs=pairs,
-        episodes=pairs,
+        pairs=sim_pairs if sim_pairs else pairs,
+        episodes=sim_pairs if sim_pairs else pairs,
         strategy=strategy,
         scan=s.service.ugv_scan_source,
         allow_untrained_encoder=any(n.startswith("encoder_") for n in stand_ins),
@@ -130,12 +160,15 @@ def loadtest(
     sup = Supervisor(run_dir / "logs")
     try:
         servers = ["edge", "proxy"] if (through_proxy or mode == "sim") else ["edge"]
-        if mode == "sim":
+        if mode == "sim" or sim_pairs:
             servers = [n for n in cmds if n.startswith("world")] + servers
         _start(sup, prog, globals_, cmds, servers, s, pairs)
         edge_pid = sup.get("edge").proc.pid
         proxy_pid = sup.get("proxy").proc.pid if "proxy" in servers else None
         if mode == "replay":
+            sim_ugvs = []
+            if sim_pairs:
+                sim_ugvs = _start_ugvs(sup, prog, globals_, cmds, s, run_dir, sim_pairs)
             target = (
                 f"127.0.0.1:{s.service.proxy_port}"
                 if through_proxy
@@ -146,6 +179,11 @@ def loadtest(
                 client_nice, seed, edge_pid, proxy_pid,
             )  # fmt: skip
             res["trace"] = {"path": str(trace_path), **trace_meta}
+            if sim_pairs:
+                for name in sim_ugvs:
+                    sup.stop(sup.get(name), grace_s=15)
+                res["sim"] = {"pairs": sim_pairs, **_ugv_frames(run_dir, sim_ugvs)}
+                res["frames_lost_total"] = res["frames_lost"] + res["sim"]["frames_lost"]
         else:
             res = _run_sim(sup, prog, globals_, cmds, s, run_dir, duration, warmup, edge_pid,
                            proxy_pid)  # fmt: skip
@@ -154,6 +192,7 @@ def loadtest(
     res.update(
         mode=mode,
         pairs=pairs,
+        sim_pairs=sim_pairs,
         through_proxy=bool(through_proxy or mode == "sim"),
         policies_trained=trained,
         stand_ins=stand_ins,
@@ -265,9 +304,14 @@ def _run_replay(
     time.sleep(max(0.0, start_at + warmup - time.time()))
     seq0 = _get(f"{admin}/v1/latency")["seq"]
     c0, t0 = _cpu_now(pids), time.time()
+    rss0 = _rss_mb(edge_pid)
     cc0 = sum(_cpu_seconds(p.pid) or 0.0 for p in procs if p.pid)
-    time.sleep(max(0.0, start_at + duration - time.time()))
+    rss_samples = [rss0]
+    while time.time() < start_at + duration:
+        time.sleep(max(0.0, min(5.0, start_at + duration - time.time())))
+        rss_samples.append(_rss_mb(edge_pid))
     c1, t1 = _cpu_now(pids), time.time()
+    rss1 = _rss_mb(edge_pid)
     cc1 = sum(_cpu_seconds(p.pid) or 0.0 for p in procs if p.pid)
     total = ReplayResult()
     for _ in procs:
@@ -294,6 +338,13 @@ def _run_replay(
         "edge_slot_latency_ms_p99": None if lat["p99_s"] is None else round(lat["p99_s"] * 1e3, 3),
         "edge_cpu_percent": cpu["edge"],
         "proxy_cpu_percent": cpu["proxy"],
+        "edge_rss_mb": {
+            "start": rss0,
+            "end": rss1,
+            "max": max((v for v in rss_samples if v is not None), default=None),
+            "what": "VmRSS of the edge process at the start and end of the "
+            "measured window (after --warmup), sampled every 5 s",
+        },  # fmt: skip
         "client_cpu_percent": round(100 * (cc1 - cc0) / (t1 - t0), 1),
         "mean_k_sent": {r: (v / (sent / 2) if sent else None) for r, v in total.k_sum.items()},
         "edge_stats_k_mean": {r: stats["k"][r]["mean"] for r in ("front", "rear")},
@@ -308,30 +359,29 @@ def _run_replay(
     }
 
 
-def _run_sim(sup, prog, globals_, cmds, s, run_dir, duration, warmup, edge_pid, proxy_pid):
+def _start_ugvs(sup, prog, globals_, cmds, s, run_dir, pairs: int) -> list[str]:
+    """Start every UGV process of ``cmds`` (episodes back to back) and wait until each pair
+    has joined and had a slot processed; their names."""
     ugvs = [n for n in cmds if n.startswith("ugv-")]
     for name in ugvs:
         argv = list(cmds[name])
         if "--episodes" in argv:  # run episodes back to back for the whole duration
             argv[argv.index("--episodes") + 1] = "0"
         sup.start(name, [*prog, *globals_, *argv, "--json", str(run_dir / f"{name}.json")])
-    pids = {"edge": edge_pid, "proxy": proxy_pid}
     admin = f"http://127.0.0.1:{s.service.admin_port}"
     t_ready = time.time()
-    while not _all_pairs_running(admin, len(ugvs) // 2):  # UGV processes take seconds to start
+    while not _all_pairs_running(admin, pairs):  # UGV processes take seconds to start
         bad = sup.failed()
         if bad:
             fail(f"{bad[0].name} exited: {bad[0].log_tail()}")
         if time.time() - t_ready > 180:
             fail("the UGV pairs did not all start within 180 s")
         time.sleep(0.5)
-    startup_s = time.time() - t_ready
-    time.sleep(warmup)
-    c0, t0 = _cpu_now(pids), time.time()
-    time.sleep(max(0.0, duration - warmup))
-    c1, t1 = _cpu_now(pids), time.time()
-    for name in ugvs:
-        sup.stop(sup.get(name), grace_s=15)
+    return ugvs
+
+
+def _ugv_frames(run_dir: Path, ugvs: list[str]) -> dict[str, Any]:
+    """Frames of stopped UGV processes, from the stats JSON each wrote on exit."""
     sent = answered = in_flight = 0
     rtts: list[float] = []
     for name in ugvs:
@@ -341,21 +391,45 @@ def _run_sim(sup, prog, globals_, cmds, s, run_dir, duration, warmup, edge_pid, 
         answered += len(st.get("rtt_s", []))
         in_flight += int(bool(st.get("awaiting_downlink")))
         rtts += st.get("rtt_s", [])
-    cpu = _cpu_percent(c0, c1, t1 - t0)
     return {
-        "duration_s": duration,
-        "warmup_s": warmup,
         "frames_sent": sent,
         "frames_answered": answered,
         "frames_lost": sent - answered - in_flight,
         "frames_in_flight_at_stop": in_flight,
-        "ugv_startup_s": round(startup_s, 1),
-        "achieved_slots_per_s_per_ugv": round(
-            answered / max(1, len(ugvs)) / (time.time() - t_ready), 2
-        ),
         "rtt_ms_p50": _pct_ms(rtts, 50),
         "rtt_ms_p95": _pct_ms(rtts, 95),
         "rtt_ms_p99": _pct_ms(rtts, 99),
+    }
+
+
+def _run_sim(sup, prog, globals_, cmds, s, run_dir, duration, warmup, edge_pid, proxy_pid):
+    pids = {"edge": edge_pid, "proxy": proxy_pid}
+    t_ready = time.time()
+    ugvs = _start_ugvs(sup, prog, globals_, cmds, s, run_dir,
+                       len([n for n in cmds if n.startswith("ugv-")]) // 2)  # fmt: skip
+    startup_s = time.time() - t_ready
+    time.sleep(warmup)
+    c0, t0 = _cpu_now(pids), time.time()
+    time.sleep(max(0.0, duration - warmup))
+    c1, t1 = _cpu_now(pids), time.time()
+    for name in ugvs:
+        sup.stop(sup.get(name), grace_s=15)
+    fr = _ugv_frames(run_dir, ugvs)
+    cpu = _cpu_percent(c0, c1, t1 - t0)
+    return {
+        "duration_s": duration,
+        "warmup_s": warmup,
+        **{
+            k: fr[k]
+            for k in ("frames_sent", "frames_answered", "frames_lost", "frames_in_flight_at_stop")
+        },  # fmt: skip
+        "ugv_startup_s": round(startup_s, 1),
+        "achieved_slots_per_s_per_ugv": round(
+            fr["frames_answered"] / max(1, len(ugvs)) / (time.time() - t_ready), 2
+        ),
+        "rtt_ms_p50": fr["rtt_ms_p50"],
+        "rtt_ms_p95": fr["rtt_ms_p95"],
+        "rtt_ms_p99": fr["rtt_ms_p99"],
         "rtt_what": "slot round trip at the UGV client: frame written -> its downlink",
         "edge_cpu_percent": cpu["edge"],
         "proxy_cpu_percent": cpu["proxy"],

@@ -39,6 +39,13 @@ def proxy(
         None, "--channel-mode", help="levels or rayleigh (default: channel.mode)"
     ),
     seed: int | None = typer.Option(None, "--channel-seed", help="default: channel.seed"),
+    tls_cert: str | None = typer.Option(
+        None, "--tls-cert", help="PEM certificate the proxy presents (service.tls_cert_file)"
+    ),
+    tls_key: str | None = typer.Option(None, "--tls-key", help="its key (service.tls_key_file)"),
+    tls_ca: str | None = typer.Option(
+        None, "--tls-ca", help="CA to verify the edge with: TLS upstream (service.tls_ca_file)"
+    ),
 ) -> None:
     """Hold every uplink frame T_up = bits / rate of wall time, stamp g(t) and T_up, forward."""
     s = settings_from(
@@ -49,6 +56,9 @@ def proxy(
             "edge_host": edge_host,
             "edge_port": edge_port,
             "proxy_metrics_port": metrics_port,
+            "tls_cert_file": tls_cert,
+            "tls_key_file": tls_key,
+            "tls_ca_file": tls_ca,
         },
         channel={"loss_prob": loss_prob, "mode": mode, "seed": seed},
     )

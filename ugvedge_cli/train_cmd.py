@@ -179,5 +179,6 @@ def train_codec(
         )
     write_json(summary, json_path)
 
+
 # phase1 / phase2 / all (the served policies) live in their own module
 __import__("ugvedge_cli.train_policy_cmd")

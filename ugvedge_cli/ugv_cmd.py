@@ -60,13 +60,16 @@ def ugv(
     seed_offset: int = typer.Option(0, "--seed-offset", min=0, help="front: first seed + this"),
     seed_step: int = typer.Option(1, "--seed-step", min=1, help="front: seed increment"),
     json_path: str | None = typer.Option(None, "--json", help="write client stats here on exit"),
+    tls_ca: str | None = typer.Option(
+        None, "--tls-ca", help="CA to verify the proxy/edge with: TLS (service.tls_ca_file)"
+    ),
 ) -> None:
     """Scan -> encode -> LSA(k) -> uplink frame -> downlink -> drive, every slot; fail-safe stop."""
     s = settings_from(
         ctx,
         sim={"lidar_preset": preset},
         paths={"models_dir": str(models_dir) if models_dir else None},
-        service={"ugv_scan_source": scan},
+        service={"ugv_scan_source": scan, "tls_ca_file": tls_ca},
     )
     if role not in ("front", "rear"):
         fail(f"--role must be front or rear, got {role!r}")

@@ -14,8 +14,9 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from ugvedge.config import Settings
+from ugvedge.tls import add_port, aio_channel
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
-from uplink_proxy.link import UplinkModel
+from uplink_proxy.link import Admission, UplinkModel
 from uplink_proxy.metrics import ProxyMetrics
 from uplink_proxy.servicer import EdgeOffloadProxy, ForwardRecord
 
@@ -82,6 +83,7 @@ async def start_proxy_server(
     metrics_port: int | None = None,
     serve_metrics: bool = True,
     on_forward: Callable[[ForwardRecord], None] | None = None,
+    on_drop: Callable[[Admission], None] | None = None,
 ) -> RunningProxy:
     """Start the proxy. Defaults come from ``settings.service`` (host, proxy_port, edge_host:
     edge_port, proxy_metrics_port); ports may be 0 (any free port, the bound one is returned).
@@ -99,7 +101,7 @@ async def start_proxy_server(
         except OSError as exc:
             raise OSError(f"cannot bind the proxy metrics port {host}:{mport}: {exc}") from exc
 
-    upstream = grpc.aio.insecure_channel(target, options=upstream_options(settings))
+    upstream = aio_channel(target, settings, upstream_options(settings))
     servicer = EdgeOffloadProxy(
         edge_pb2_grpc.EdgeOffloadStub(upstream),
         UplinkModel(settings.channel, max_hold_s=s.proxy_max_hold_s),
@@ -107,6 +109,7 @@ async def start_proxy_server(
         spin_s=s.proxy_spin_s,
         max_queued_frames=s.proxy_max_queued_frames,
         on_forward=on_forward,
+        on_drop=on_drop,
     )
     server = grpc.aio.server(options=server_options(settings))
     edge_pb2_grpc.add_EdgeOffloadServicer_to_server(servicer, server)
@@ -122,8 +125,8 @@ async def start_proxy_server(
 
     address = f"{host}:{port}"
     try:
-        bound = server.add_insecure_port(address)
-    except RuntimeError as exc:
+        bound = add_port(server, address, settings)
+    except (RuntimeError, ValueError) as exc:
         await _cleanup()
         raise OSError(f"cannot bind the proxy gRPC port {address}: {exc}") from exc
     if bound == 0:
@@ -134,8 +137,9 @@ async def start_proxy_server(
         await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
     c = settings.channel
     log.info(
-        "proxy on %s:%d -> edge %s (channel %s, seed %d, loss %.3g, spin %.1f ms), metrics %s",
-        host, bound, target, c.mode, c.seed, c.loss_prob, s.proxy_spin_s * 1e3,
+        "proxy on %s:%d%s -> edge %s%s (channel %s, seed %d, loss %.3g, spin %.1f ms), metrics %s",
+        host, bound, " (TLS)" if s.tls_cert_file else "", target,
+        " (TLS)" if s.tls_ca_file else "", c.mode, c.seed, c.loss_prob, s.proxy_spin_s * 1e3,
         f"on :{bound_metrics}" if bound_metrics is not None else "off",
     )  # fmt: skip
     return RunningProxy(

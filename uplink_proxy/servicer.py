@@ -106,6 +106,7 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
         spin_s: float,
         max_queued_frames: int,
         on_forward: Callable[[ForwardRecord], None] | None = None,
+        on_drop: Callable[[Admission], None] | None = None,
     ) -> None:
         self.stub = stub
         self.model = model
@@ -113,6 +114,7 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
         self.spin_s = float(spin_s)
         self.max_queued_frames = int(max_queued_frames)
         self.on_forward = on_forward
+        self.on_drop = on_drop
 
     # -- unary pass-through ------------------------------------------------------------------
     async def Join(self, request: edge_pb2.JoinRequest, context: grpc.aio.ServicerContext):  # noqa: N802
@@ -188,6 +190,8 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
                     return
                 if adm.drop is not None:
                     self.metrics.dropped(adm)
+                    if self.on_drop is not None:
+                        self.on_drop(adm)
                     log.debug("dropped %s/%s slot %d (%s)", adm.pair_id, adm.role, adm.slot,
                               adm.drop)  # fmt: skip
                     continue

@@ -87,4 +87,4 @@ def test_bench_encode_clear_errors(tmp_path: Path) -> None:
     bad = tmp_path / "bad.npz"
     np.savez(bad, other=np.zeros((5, 3), np.float32))
     res = CliRunner().invoke(app, ["bench", "encode", "--scans", str(bad)])
-    assert res.exit_code == 2 and "no scan 'front'" in res.output
+    assert res.exit_code == 2 and "no scan 'front_0'" in res.output

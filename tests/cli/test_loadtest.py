@@ -68,3 +68,27 @@ def test_replay_loadtest_through_the_proxy(tmp_path: Path) -> None:
     assert res["edge_cpu_percent"] is not None and res["proxy_cpu_percent"] is not None
     assert res["edge_t_up_mean_ms"] > 0  # frames carried the proxy's stamp
     assert res["policies_trained"] is False and "pi3" in res["stand_ins"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not TRACE.exists(), reason="tests/data/latent_traces_small.npz not recorded")
+def test_soak_sim_pair_plus_replay_pairs_through_the_proxy(tmp_path: Path) -> None:
+    """The soak, short: one real sim pair (world + two UGV processes) beside replay pairs, all
+    through the proxy: no frame lost in either group, p99 and the edge's RSS reported. The
+    60-s figure in docs/RELIABILITY.md comes from the same command with --duration 60."""
+    out = tmp_path / "soak.json"
+    r = subprocess.run(
+        [UGVEDGE, *_sets(tmp_path), "--set", "sim.lidar_preset=tiny", "loadtest", "--pairs", "4",
+         "--sim-pairs", "1", "--rate", "10", "--duration", "12", "--warmup", "2", "--trace",
+         str(TRACE), "--clients", "1", "--json", str(out)],
+        capture_output=True, text=True, timeout=400,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["through_proxy"] and res["sim_pairs"] == 1 and res["pairs"] == 4
+    assert res["frames_sent"] > 0 and res["frames_lost"] == 0, res
+    assert res["sim"]["frames_answered"] > 0 and res["sim"]["frames_lost"] == 0, res["sim"]
+    assert res["frames_lost_total"] == 0
+    assert res["rtt_ms_p99"] is not None and res["sim"]["rtt_ms_p99"] is not None
+    rss = res["edge_rss_mb"]
+    assert rss["start"] > 0 and rss["end"] > 0 and rss["max"] >= rss["end"]

@@ -167,7 +167,9 @@ def test_up_runs_an_episode_serves_stats_and_stops_cleanly(tmp_path: Path) -> No
         )
     ep = episodes[0]
     assert (ep["outcome"] == "success", ep["reason"], ep["slots"]) == (
-        st.success, st.reason, st.slots
+        st.success,
+        st.reason,
+        st.slots,
     )
     assert ep["mean_k_front"] == pytest.approx(st.mean_k_front)
     assert ep["mean_k_rear"] == pytest.approx(st.mean_k_rear)

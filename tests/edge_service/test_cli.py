@@ -35,8 +35,10 @@ def test_edge_bad_strategy_fails_clearly(tmp_path) -> None:
     assert r.exit_code == 2 and "fixed:K needs 1 <= K <= 127" in r.output
 
 
-def test_edge_serves_and_stops_on_sigterm(tmp_path, models_dir) -> None:
+def _serve_once(tmp_path, models_dir) -> str:
+    """Start `ugvedge edge`, check /healthz, SIGTERM it; its combined output."""
     ready = tmp_path / "ready.json"
+    ready.unlink(missing_ok=True)
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -74,6 +76,23 @@ def test_edge_serves_and_stops_on_sigterm(tmp_path, models_dir) -> None:
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
     assert "edge stopped" in out
+    return out
+
+
+def test_edge_serves_and_stops_on_sigterm_token_printed_once(tmp_path, models_dir) -> None:
+    import os
+    import stat
+
+    from edge_service.admin_token import token_path
+
+    first = _serve_once(tmp_path, models_dir)
+    path = token_path(tmp_path / "e.db")
+    token = path.read_text().strip()
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    assert f"admin token (new, printed once): {token}" in first
+    assert first.count(token) == 1  # printed, never logged
+    second = _serve_once(tmp_path, models_dir)  # same DB: the stored token, not shown again
+    assert token not in second and path.read_text().strip() == token
 
 
 @pytest.mark.slow

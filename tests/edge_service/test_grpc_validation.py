@@ -239,3 +239,40 @@ def test_oversized_message_refused(start_edge, connect, tmp_path, models_dir) ->
     assert pair["front"].stream.expect_error().code() == SC.RESOURCE_EXHAUSTED
     pair["rear"].send(0)  # the partner is still served
     assert pair["rear"].stream.recv().slot == 0
+
+
+def test_session_tokens_unguessable_and_bound(setup) -> None:
+    """Tokens are 32 url-safe characters from the OS CSPRNG (192 bits): no two alike, no
+    structure shared between them; each opens only its own (pair, role)."""
+    import re
+    import string
+
+    edge, pairs = setup
+    stub = pairs["victim"]["front"].stub
+    tokens = [
+        stub.Join(edge_pb2.JoinRequest(pair_id=f"t{i % 50}", role=1 + i % 2)).session_token
+        for i in range(400)
+    ]
+    assert len(set(tokens)) == len(tokens)
+    assert all(re.fullmatch(r"[A-Za-z0-9_-]{32}", t) for t in tokens)
+    # every position takes many values across tokens (no fixed prefix, counter or timestamp)
+    for pos in range(32):
+        assert len({t[pos] for t in tokens}) > 30
+    assert set("".join(tokens)) <= set(string.ascii_letters + string.digits + "-_")
+    # the newest token of (t0, front) (Join i = 350) opens (t0, front) only; one character
+    # changed, it is unknown
+    current = tokens[350]
+    near = ("A" if current[0] != "A" else "B") + current[1:]
+    front = pairs["victim"]["front"]
+    for token, pair_id, role, code in [
+        (current, "t1", common_pb2.ROLE_FRONT, SC.PERMISSION_DENIED),
+        (current, "t0", common_pb2.ROLE_REAR, SC.PERMISSION_DENIED),
+        (near, "t0", common_pb2.ROLE_FRONT, SC.UNAUTHENTICATED),
+        (tokens[300], "t0", common_pb2.ROLE_FRONT, SC.UNAUTHENTICATED),  # replaced by a rejoin
+    ]:
+        f = front.frame(1)
+        f.session_token, f.pair_id, f.role = token, pair_id, role
+        front.reopen()
+        front.stream.send(f)
+        err = front.stream.expect_error()
+        assert err.code() == code, err.details()

@@ -93,8 +93,8 @@ def onboard_stacks(settings: Settings) -> dict[str, OnboardStack]:
 
 @dataclass
 class PairClients:
-    front: UgvClient
-    rear: UgvClient
+    front: UgvClient | None
+    rear: UgvClient | None
     tasks: list[asyncio.Task]
 
     async def stop(self) -> None:
@@ -114,19 +114,25 @@ async def start_world(settings: Settings) -> tuple[RunningWorldServer, Recording
 
 
 def start_clients(
-    settings: Settings, *, episodes: int, seed_start: int, pair_id: str = "pair-0"
+    settings: Settings,
+    *,
+    episodes: int,
+    seed_start: int,
+    pair_id: str = "pair-0",
+    roles: tuple[str, ...] = ROLES,
 ) -> PairClients:
+    """In-process UGV clients of ``roles`` (the others may run as processes)."""
     stacks = onboard_stacks(settings)
     proxy = f"127.0.0.1:{settings.service.proxy_port}"
     world = f"127.0.0.1:{settings.service.world_port}"
-    clients = {}
-    for role in ROLES:
+    clients: dict[str, UgvClient] = {}
+    for role in roles:
         robot = SimRobot(role, WorldClient(world), settings.sim, scan_source="grpc")
         link = EdgeLink(proxy, settings, role=role, pair_id=pair_id, stack=stacks[role])
         plan = EpisodePlan(seed_start=seed_start, episodes=episodes) if role == "front" else None
         clients[role] = UgvClient(settings, robot=robot, stack=stacks[role], link=link, plan=plan)
-    tasks = [asyncio.create_task(clients[r].run()) for r in ROLES]
-    return PairClients(clients["front"], clients["rear"], tasks)
+    tasks = [asyncio.create_task(clients[r].run()) for r in roles]
+    return PairClients(clients.get("front"), clients.get("rear"), tasks)
 
 
 # -- fixtures -------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,7 @@ from ugvedge.config import ROLES
 from uplink_proxy.server import start_proxy_server
 
 SEED = 200_003
+EPISODES = 8  # of the loss test (stand-in policies drop the box within a few slots)
 
 
 async def _run_distributed(dist, s, seed: int, episodes: int = 1):
@@ -101,96 +103,336 @@ def test_distributed_run_equals_in_process_pair(
         assert a[2:] == pytest.approx(b[2:], abs=1e-6), (a, b)
 
 
-def _start_edge_process(s, tmp_path: Path, tag: str) -> subprocess.Popen:
+def _globals(s) -> list[str]:
+    """`--set` options giving a child process this test stack's settings."""
+    sv = s.service
+    sets = {
+        "paths.models_dir": s.paths.models_dir, "paths.db_path": s.paths.db_path,
+        "service.edge_port": sv.edge_port, "service.admin_port": sv.admin_port,
+        "service.proxy_port": sv.proxy_port, "service.world_port": sv.world_port,
+        "sim.lidar_preset": s.sim.lidar_preset, "sim.max_slots": s.sim.max_slots,
+        "service.ugv_downlink_deadline_s": sv.ugv_downlink_deadline_s,
+        "service.ugv_backoff_initial_s": sv.ugv_backoff_initial_s,
+        "service.ugv_backoff_max_s": sv.ugv_backoff_max_s,
+        "edge.slot_deadline_s": s.edge.slot_deadline_s,
+        "edge.store_flush_s": s.edge.store_flush_s,
+        "edge.ugv_lost_abort_s": s.edge.ugv_lost_abort_s,
+    }  # fmt: skip
+    return [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
+
+
+def _start_process(s, tmp_path: Path, tag: str, argv: list[str]) -> subprocess.Popen:
     exe = Path(sys.executable).with_name("ugvedge")
+    log = (tmp_path / f"{tag}.log").open("wb")
+    return subprocess.Popen([str(exe), *_globals(s), *argv], stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
+
+
+def _start_edge_process(s, tmp_path: Path, tag: str) -> subprocess.Popen:
     ready = tmp_path / f"edge-{tag}.ready"
     ready.unlink(missing_ok=True)
-    sv = s.service
-    cmd = [
-        str(exe),
-        "--set", f"paths.models_dir={s.paths.models_dir}",
-        "--set", f"paths.db_path={s.paths.db_path}",
-        "--set", f"service.edge_port={sv.edge_port}",
-        "--set", f"service.admin_port={sv.admin_port}",
-        "edge", "--ready-file", str(ready),
-    ]  # fmt: skip
-    log = (tmp_path / f"edge-{tag}.log").open("wb")
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = _start_process(s, tmp_path, f"edge-{tag}", ["edge", "--ready-file", str(ready)])
     deadline = time.monotonic() + 90
     while not ready.exists():
         if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
             raise RuntimeError((tmp_path / f"edge-{tag}.log").read_text()[-2000:])
         time.sleep(0.1)
-    assert json.loads(ready.read_text())["grpc_port"] == sv.edge_port
+    assert json.loads(ready.read_text())["grpc_port"] == s.service.edge_port
     return proc
 
 
+def _start_proxy_process(s, tmp_path: Path, tag: str) -> subprocess.Popen:
+    from ugvedge_cli.health_cmd import check
+
+    proc = _start_process(s, tmp_path, f"proxy-{tag}", ["proxy", "--no-metrics"])
+    deadline = time.monotonic() + 90
+    while not check("proxy", s, timeout_s=1.0)[0]:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError((tmp_path / f"proxy-{tag}.log").read_text()[-2000:])
+        time.sleep(0.2)
+    return proc
+
+
+def _end(*procs: subprocess.Popen | None) -> None:
+    for p in procs:
+        if p is not None and p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+            p.wait(15)
+
+
+def _rest(s, path: str):
+    with urllib.request.urlopen(f"http://127.0.0.1:{s.service.admin_port}{path}", timeout=10) as r:
+        return json.loads(r.read())
+
+
+async def _wait(pred, timeout_s: float, what: str) -> None:
+    t0 = time.monotonic()
+    while not pred():
+        assert time.monotonic() - t0 < timeout_s, what
+        await asyncio.sleep(0.02)
+
+
+def _check_stopped_within_two_slots(rec, n_before: int, kill_ep: int, kill_slot: int, roles):
+    """After the kill: each role's first zero command is for the slot in flight or the next
+    (the downlink in flight may have beaten the kill); nothing but zero after that."""
+    during = rec.commands[n_before:]
+    for role in roles:
+        mine = [c for c in during if c[2] == role]
+        late = [c for c in mine if c[0] != kill_ep or c[1] > kill_slot + 1]
+        assert all(c[3] == 0.0 and c[4] == 0.0 for c in late), late
+        zero = [c for c in mine if c[3] == 0.0 and c[4] == 0.0]
+        assert zero and zero[0][0] == kill_ep, (kill_slot, mine)
+        assert zero[0][1] <= kill_slot + 1, (kill_slot, mine)
+
+
 @pytest.mark.slow
-def test_killing_the_edge_stops_both_ugvs_and_they_rejoin(tmp_path, stand_in_models, dist):
-    """SIGKILL the edge mid-episode: both UGVs command zero velocity within 2 slots, drive
-    nothing else while it is gone, and rejoin and drive again once it is back."""
-    s = dist.stack_settings(tmp_path, stand_in_models)
-    edge = _start_edge_process(s, tmp_path, "a")
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("victim", ["edge", "proxy"])
+def test_killing_edge_or_proxy_stops_both_ugvs_they_rejoin_nothing_stored_lost(
+    tmp_path, stand_in_models, dist, victim
+):
+    """SIGKILL the edge (or the proxy) mid-episode, after some episodes are stored: both UGVs
+    command zero velocity within 2 slots and nothing else while it is gone; once it is back
+    they rejoin and drive again; every episode and stat stored before the kill is still in
+    SQLite, and no episode is counted twice."""
+    s = dist.stack_settings(tmp_path, stand_in_models, sim={"max_slots": 12})
 
     async def scenario():
         world, rec = await dist.start_world(s)
-        proxy = await start_proxy_server(s, serve_metrics=False)
+        edge_t = proc = proc2 = proxy = None
+        if victim == "edge":
+            proc = _start_edge_process(s, tmp_path, "a")
+            proxy = await start_proxy_server(s, serve_metrics=False)
+        else:
+            codecs, policies = load_models(s)
+            edge_t = EdgeInThread(s, codecs=codecs, policies=policies).start()
+            proc = await asyncio.to_thread(_start_proxy_process, s, tmp_path, "a")
         clients = dist.start_clients(s, episodes=1000, seed_start=SEED)
-        edge2 = None
+        front, rear = clients.front, clients.rear
         try:
+            await _wait(lambda: front.stats.episodes_reported >= 2, 180, "no episodes stored")
             # kill while both UGVs have a frame in flight (mid-slot, mid-episode)
-            for _ in range(20_000):
-                snap = world.clock.snapshot()
-                if (
-                    clients.front.stats.slots >= 3
-                    and clients.front.stats.awaiting_downlink
-                    and clients.rear.stats.awaiting_downlink
-                    and snap.slot == 0  # an episode's first slot: it has a next one
-                    and not snap.done
-                ):
-                    break
-                await asyncio.sleep(0.001)
-            else:
-                raise AssertionError("the pair never got going")
+            await _wait(
+                lambda: front.stats.awaiting_downlink and rear.stats.awaiting_downlink
+                and world.clock.snapshot().slot <= 1 and not world.clock.snapshot().done,
+                60, "the pair never got going",
+            )  # fmt: skip
+            before_eps = (await asyncio.to_thread(_rest, s, "/v1/episodes?limit=1000"))["episodes"]
+            before_stats = await asyncio.to_thread(_rest, s, "/v1/stats")
             kill_ep, kill_slot = rec.episode, world.clock.snapshot().slot
             n_before = len(rec.commands)
-            os.killpg(edge.pid, signal.SIGKILL)
-            edge.wait(10)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
             t_kill = time.monotonic()
-            while min(c.stats.failsafe_stops for c in (clients.front, clients.rear)) < 1:
-                assert time.monotonic() - t_kill < 10, "no fail-safe within 10 s"
-                await asyncio.sleep(0.02)
+            await _wait(lambda: min(front.stats.failsafe_stops, rear.stats.failsafe_stops) >= 1,
+                        10, "no fail-safe within 10 s")  # fmt: skip
+            fail_s = time.monotonic() - t_kill
             await asyncio.sleep(1.0)  # the UGVs are retrying Join now
-            during = rec.commands[n_before:]
-            for role in ROLES:
-                mine = [c for c in during if c[2] == role]
-                late = [c for c in mine if c[0] != kill_ep or c[1] > kill_slot + 1]
-                # nothing but zero velocity after the slot in flight at the kill
-                assert all(c[3] == 0.0 and c[4] == 0.0 for c in late), late
-                zero = [c for c in mine if c[3] == 0.0 and c[4] == 0.0]
-                # the downlink of the slot in flight may have beaten the kill: then the next
-                assert zero and zero[0][0] == kill_ep, (kill_slot, mine)
-                assert zero[0][1] <= kill_slot + 1, (kill_slot, mine)
-            # the edge comes back on the same ports: both UGVs rejoin and drive again
-            edge2 = await asyncio.to_thread(_start_edge_process, s, tmp_path, "b")
-            joins = {c: c.stats.joins for c in (clients.front, clients.rear)}
-            slots = clients.front.stats.slots
-            t_back = time.monotonic()
-            while clients.front.stats.slots < slots + 3 or clients.rear.stats.slots < 3:
-                assert time.monotonic() - t_back < 30, "UGVs did not resume after the edge"
-                await asyncio.sleep(0.05)
+            _check_stopped_within_two_slots(rec, n_before, kill_ep, kill_slot, ROLES)
+            # it comes back on the same ports: both UGVs rejoin and drive again
+            start = _start_edge_process if victim == "edge" else _start_proxy_process
+            proc2 = await asyncio.to_thread(start, s, tmp_path, "b")
+            joins = {c: c.stats.joins for c in (front, rear)}
+            slots, reported = front.stats.slots, front.stats.episodes_reported
+            await _wait(lambda: front.stats.slots >= slots + 3 and rear.stats.slots >= 3, 60,
+                        "UGVs did not resume")  # fmt: skip
             for c, j in joins.items():
-                assert c.stats.joins == j + 1 and c.stats.reconnects >= 1
-            return clients
+                assert c.stats.joins >= j + 1 and c.stats.reconnects >= 1
+            await _wait(lambda: front.stats.episodes_reported >= reported + 2, 180,
+                        "no episodes after the restart")  # fmt: skip
+            after_eps = (await asyncio.to_thread(_rest, s, "/v1/episodes?limit=1000"))["episodes"]
+            after_stats = await asyncio.to_thread(_rest, s, "/v1/stats")
+            n_reported = front.stats.episodes_reported
+        finally:
+            await clients.stop()
+            if proxy is not None:
+                await proxy.stop(0.2)
+            await world.stop()
+            _end(proc, proc2)
+            if edge_t is not None:
+                edge_t.stop()
+        return before_eps, before_stats, after_eps, after_stats, n_reported, fail_s
+
+    before_eps, before_stats, after_eps, after_stats, n_reported, fail_s = asyncio.run(scenario())
+    by_id = {e["id"]: e for e in after_eps}
+    assert len(before_eps) >= 2
+    for e in before_eps:  # every episode stored before the kill, unchanged
+        assert by_id[e["id"]] == e
+    seeds = [e["seed"] for e in after_eps]
+    assert len(set(seeds)) == len(seeds) == len(after_eps) == n_reported  # none twice
+    assert after_stats["episodes"] == len(after_eps) and after_stats["aborted"] == 0
+    for role in ROLES:
+        assert after_stats["k"][role]["frames"] > before_stats["k"][role]["frames"]
+    print(
+        f"{victim} killed: fail-safe after {fail_s * 1e3:.0f} ms; episodes before "
+        f"{len(before_eps)}, after {len(after_eps)} (all {len(seeds)} seeds distinct)"
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_killing_a_ugv_stops_its_partner_and_aborts_the_episode(tmp_path, stand_in_models, dist):
+    """SIGKILL the front UGV's process mid-episode: the rear commands zero velocity within 2
+    slots (the edge answers its slots with stop at once), the edge stores the episode as
+    `aborted` with reason front_lost, and another pair on the same edge keeps being served."""
+    s = dist.stack_settings(
+        tmp_path, stand_in_models, service={"world_slot_deadline_s": 1.0},
+        edge={"ugv_lost_abort_s": 1.0},
+    )  # fmt: skip
+    s1 = s.model_copy(deep=True)  # the other pair: its own world
+    s1.service.world_port = dist.free_port()
+
+    async def scenario():
+        world, rec = await dist.start_world(s)
+        world1, _ = await dist.start_world(s1)
+        codecs, policies = load_models(s)
+        edge = EdgeInThread(s, codecs=codecs, policies=policies).start()
+        proxy = await start_proxy_server(s, serve_metrics=False)
+        front_proc = _start_process(s, tmp_path, "ugv-front", [
+            "ugv", "--role", "front", "--pair", "0", "--allow-untrained-encoder",
+            "--episodes", "0", "--seed-start", str(SEED),
+        ])  # fmt: skip
+        rear = dist.start_clients(s, episodes=0, seed_start=SEED, roles=("rear",))
+        other = dist.start_clients(s1, episodes=1000, seed_start=SEED + 1, pair_id="pair-1")
+        try:
+            r = rear.rear
+            # (stand-in policies drop the box within a few slots: kill in an episode's first)
+            await _wait(lambda: r.stats.slots >= 3 and r.stats.awaiting_downlink
+                        and world.clock.snapshot().slot <= 1 and not world.clock.snapshot().done,
+                        180, "pair-0 never got going")  # fmt: skip
+            kill_ep, kill_slot = rec.episode, world.clock.snapshot().slot
+            n_before = len(rec.commands)
+            os.killpg(front_proc.pid, signal.SIGKILL)
+            front_proc.wait(10)
+            t_kill = time.monotonic()
+            # the rear's next slots come (world deadline) and are answered with stop
+            await _wait(lambda: any(c[2] == "rear" and c[1] >= kill_slot + 2
+                                    for c in rec.commands[n_before:]), 30,
+                        "the world did not move on")  # fmt: skip
+            _check_stopped_within_two_slots(rec, n_before, kill_ep, kill_slot, ["rear"])
+            assert r.stats.edge_stops >= 1
+            eps: list = []
+
+            def aborted() -> bool:
+                eps[:] = [e for e in _rest(s, "/v1/episodes?pair=pair-0")["episodes"]
+                          if e["outcome"] == "aborted"]  # fmt: skip
+                return bool(eps)
+
+            await _wait_thread(aborted, 30, "no aborted episode")
+            abort_s = time.monotonic() - t_kill
+            other_slots = other.front.stats.slots
+            await _wait(lambda: other.front.stats.slots >= other_slots + 5, 60,
+                        "the other pair is not served")  # fmt: skip
+            return eps, abort_s, other.front.stats.failsafe_stops
+        finally:
+            _end(front_proc)
+            await rear.stop()
+            await other.stop()
+            await proxy.stop(0.2)
+            edge.stop()
+            await world.stop()
+            await world1.stop()
+
+    eps, abort_s, other_failsafes = asyncio.run(scenario())
+    assert len(eps) == 1 and eps[0]["reason"] == "front_lost" and eps[0]["edge_slots"] >= 1
+    assert other_failsafes == 0
+    print(f"front UGV killed: episode aborted after {abort_s:.2f} s ({eps[0]['reason']})")
+
+
+async def _wait_thread(pred, timeout_s: float, what: str) -> None:
+    t0 = time.monotonic()
+    while not await asyncio.to_thread(pred):
+        assert time.monotonic() - t0 < timeout_s, what
+        await asyncio.sleep(0.1)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("channel_seed", [11, 21])
+def test_uplink_loss_20pct_reuses_latents_and_late_counts_match_drops(
+    tmp_path, stand_in_models, dist, channel_seed
+):
+    """The proxy drops 20% of frames: the episode goes on (a slot missing a frame is processed
+    with that role's last latent at the slot deadline), and the edge's late-frame counters
+    equal the drops, less the frames of slots where both frames were dropped (no frame of
+    those reaches the edge; both UGVs fail safe and go on with the next slot).
+
+    The proxy's loss is keyed by (channel seed, pair, role, slot) and slots restart every
+    episode (DECISIONS.md), so each seed gives one loss pattern per slot index: seed 11 drops
+    single frames only, seed 21 also both frames of a slot."""
+    s = dist.stack_settings(
+        tmp_path, stand_in_models, sim={"max_slots": 60},
+        channel={"loss_prob": 0.2, "seed": channel_seed},
+        service={"ugv_downlink_deadline_s": 2.0}, edge={"slot_deadline_s": 1.0},
+    )  # fmt: skip
+    admitted: list = []  # (role, slot, dropped) in the order the proxy admitted them
+
+    async def scenario():
+        world, rec = await dist.start_world(s)
+        proxy = await start_proxy_server(
+            s, serve_metrics=False,
+            on_drop=lambda a: admitted.append((a.role, a.slot, True)),
+            on_forward=lambda f: admitted.append((f.admission.role, f.admission.slot, False)),
+        )  # fmt: skip
+        codecs, policies = load_models(s)
+        edge = EdgeInThread(s, codecs=codecs, policies=policies).start()
+        clients = dist.start_clients(s, episodes=EPISODES, seed_start=SEED)
+        try:
+            await asyncio.wait_for(clients.tasks[0], 400)
+            stats = await asyncio.to_thread(_rest, s, "/v1/stats")
+            pair = await asyncio.to_thread(_rest, s, "/v1/pairs/pair-0")
+            metrics = await asyncio.to_thread(
+                lambda: (
+                    urllib.request.urlopen(
+                        f"http://127.0.0.1:{s.service.admin_port}/metrics", timeout=10
+                    )
+                    .read()
+                    .decode()
+                )
+            )
+            name = "ugvedge_proxy_frames_dropped_total"
+            dropped = {r: proxy.metrics.value(name, {"role": r, "reason": "loss"})
+                       for r in ROLES}  # fmt: skip
+            return clients, stats, pair, metrics, dropped
         finally:
             await clients.stop()
             await proxy.stop(0.2)
+            edge.stop()
             await world.stop()
-            for p in (edge, edge2):
-                if p is not None and p.poll() is None:
-                    os.killpg(p.pid, signal.SIGTERM)
-                    p.wait(15)
 
-    clients = asyncio.run(scenario())
-    assert clients.front.stats.failsafe_stops >= 1 and clients.rear.stats.failsafe_stops >= 1
+    clients, stats, pair, metrics, dropped = asyncio.run(scenario())
+    results = clients.front.stats.episode_results
+    assert len(results) == EPISODES  # every episode went on to its end and was reported
+    assert all(r["outcome"] in ("success", "failure") and r["slots"] > 0 for r in results)
+    # key each admitted frame by (episode, slot): a role's slots restart at 0 per episode, and
+    # a role has one frame in flight at a time, so its admissions come in slot order
+    drops: dict[tuple[int, int], set[str]] = {}
+    episode, prev = dict.fromkeys(ROLES, 0), dict.fromkeys(ROLES, -1)
+    for role, slot, was_dropped in admitted:
+        if slot <= prev[role]:
+            episode[role] += 1
+        prev[role] = slot
+        if was_dropped:
+            drops.setdefault((episode[role], slot), set()).add(role)
+    assert episode["front"] == episode["rear"] == EPISODES - 1
+    n_drop = {r: sum(r in v for v in drops.values()) for r in ROLES}
+    both = sum(len(v) == 2 for v in drops.values())
+    assert {r: float(n) for r, n in n_drop.items()} == dropped  # the proxy's own counters
+    assert sum(n_drop.values()) >= 5, n_drop
+    expected_late = sum(n_drop.values()) - 2 * both
+    assert stats["frames"]["late"] == pair["counts"]["late"] == expected_late, (stats, both)
+    for role in ROLES:
+        n = n_drop[role] - both
+        assert f'ugvedge_edge_frames_late_total{{role="{role}"}} {float(n)}' in metrics
+    assert stats["frames"]["dropped_late"] == 0 and stats["aborted"] == 0
+    assert stats["episodes"] == EPISODES
+    if channel_seed == 21:
+        assert both > 0  # the both-lost path is exercised
+    print(
+        f"loss 20% (seed {channel_seed}): {len(admitted)} frames, "
+        f"{sum(n_drop.values())} dropped {n_drop} "
+        f"({both} slots lost both); edge late {stats['frames']['late']} = expected "
+        f"{expected_late}; {EPISODES} episodes all reported"
+    )
