@@ -135,4 +135,10 @@ def test_bench_edge_small_run(tmp_path) -> None:
         assert key in res
     assert res["pairs"] == 3 and res["frames_sent"] == 3 * 2 * 30
     assert res["frames_lost"] == 0 and res["frames_answered"] == res["frames_sent"]
-    assert res["slots_measured"] > 0 and res["policies_trained"] is False
+    assert res["slots_measured"] > 0
+    # the shipped, trained artifacts when models/ has them, labelled stand-ins otherwise
+    from ugvedge.config import Settings
+    from ugvedge_cli.bench.edge import _have_real_models
+
+    s = Settings()
+    assert res["policies_trained"] is _have_real_models(s.paths.models_dir, s)
