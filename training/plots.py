@@ -124,6 +124,7 @@ def make_figures(
         save(fig, "fig6_k.png")
 
     rows = [json.loads(Path(p).read_text()) for p in eval_jsons]
+    rows = [r for r in rows if "strategy" in r]  # pipeline evals (not the bare expert runs)
     if rows:
         fig, ax = plt.subplots(figsize=(7, 4.2))
         groups: dict[str, list[dict[str, Any]]] = {}
@@ -185,7 +186,8 @@ def results_table(eval_jsons: list[Path]) -> str:
         "k^f | k^r | T_up ms | bits/slot | compression | failures |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
-    rows = sorted((json.loads(Path(p).read_text()) for p in eval_jsons), key=_order)
+    loaded = (json.loads(Path(p).read_text()) for p in eval_jsons)
+    rows = sorted((r for r in loaded if "strategy" in r), key=_order)
     lines = []
     for r in rows:
         fails = {k: v for k, v in r["reasons"].items() if k != "success"}
