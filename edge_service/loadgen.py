@@ -154,6 +154,7 @@ async def _drive_pair(
                     dtype=spec.dtype,
                     goal=(5.0, 0.1, -0.05) if r == "front" else None,
                     scan_time_s=slot / spec.rate_hz,
+                    episode_seed=0,  # no episode: the proxy's channel for layout seed 0
                 )
                 if slot <= answered_upto[r]:
                     res.frames_answered += 1  # its slot was answered before it went out

@@ -6,9 +6,9 @@ One slot, exactly as the distributed run does it (DESIGN.md sections 3, 5, 6, 7)
    class) to x in [0, 1]^128;
 2. LSA-encodes x with this slot's k (``LsaCodec.encode``) and builds a real ``UplinkFrame``
    (``ugvedge.frames.build_uplink_frame``, a 32-char placeholder session token, the front UGV's
-   goal vector from its route tracker);
+   goal vector from its route tracker, the episode's layout seed);
 3. the frame's serialized size (``frame_bits``) and the pair's ``ShannonChannel`` gain for
-   (pair, role, slot) give T_up, as the proxy stamps it;
+   (pair, episode seed, role, slot) give T_up, as the proxy stamps it;
 4. the edge side decodes the frame (``decode_frame_latent``, ``frame_goal``) and either runs the
    served policies through ``edge_service.inference.infer_batch`` on a real ``SlotJob`` with a k
    strategy from ``edge_service.strategies.parse_strategy``, or a training env supplies actions;
@@ -18,8 +18,9 @@ One slot, exactly as the distributed run does it (DESIGN.md sections 3, 5, 6, 7)
 A lost frame (``channel.loss_prob``) makes the edge reuse that role's last decompressed latent
 (the codec mean before any frame), as the pair coordinator does; its command is still applied at
 scan time + T_up. The channel realization is keyed by the episode's layout seed too
-(``episode_channel``: channel seed = ``channel.seed * 1_000_003 + layout seed``), so episodes do
-not all share one gain sequence; a distributed run reproduces it by giving the proxy that seed.
+(``ugvedge.channel.episode_channel``: channel seed = ``channel.seed * 1_000_003 + layout seed``),
+so episodes do not all share one gain sequence; the distributed proxy runs the same function on
+the ``episode_seed`` every frame carries, so both see the same channel every episode.
 ``coherence_slots`` (training-side experiment, default 1 = DESIGN.md) holds the
 channel gain for N slots (g of slot t = the channel's gain of block t // N), so that the stamped
 g(t) predicts g(t + 1); the distributed proxy knows only N = 1.
@@ -37,9 +38,9 @@ from typing import Any
 import numpy as np
 
 from simulator.quiet import import_pybullet_quietly, quiet_stdout
-from ugvedge.channel import ShannonChannel
+from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec, PrefixCodec
-from ugvedge.config import ROLES, ChannelSettings, Settings
+from ugvedge.config import ROLES, Settings
 from ugvedge.frames import (
     SESSION_TOKEN_CHARS,
     build_uplink_frame,
@@ -110,11 +111,6 @@ class EpisodeStats:
         d = dict(self.__dict__)
         d.pop("k_trace")
         return d
-
-
-def episode_channel(channel: ChannelSettings, layout_seed: int) -> ChannelSettings:
-    """The channel settings of one episode: the gain sequence is keyed by the layout seed."""
-    return channel.model_copy(update={"seed": int(channel.seed) * 1_000_003 + int(layout_seed)})
 
 
 class InProcessPair:
@@ -209,7 +205,7 @@ class InProcessPair:
         self.seed = int(seed)
         self.channel = ShannonChannel(
             episode_channel(self.settings.channel, self.seed), self.pair_id
-        )
+        )  # what the proxy runs for this pair's frames of episode_seed = self.seed
         ki = self.settings.codec.k_initial if k_initial is None else k_initial
         kf, kr = (ki, ki) if isinstance(ki, int | np.integer) else ki
         self.set_k(int(kf), int(kr))
@@ -246,10 +242,18 @@ class InProcessPair:
         *,
         encode: bool = True,
         position_xy: dict[str, tuple[float, float]] | None = None,
+        episode_seed: int | None = None,
     ) -> SlotFrames:
         """Steps 1-4 from given scans: what ``sense`` does after scanning (also used to turn
-        scans recorded by an ``encode=False`` rollout into the edge's observations)."""
+        scans recorded by an ``encode=False`` rollout into the edge's observations).
+
+        The frames carry ``episode_seed`` (default: the layout seed of the last ``reset``; 0
+        before any) and are sized and sampled on ``self.channel``, the channel ``reset`` keyed
+        by that seed. A caller that sets ``self.channel`` itself passes the seed it keyed it
+        by. The seed does not change a frame's size (``frame_bits``)."""
         cs = self.settings.codec
+        if episode_seed is None:
+            episode_seed = self.seed if self.seed is not None else 0
         x: dict[str, Any] = {}
         xt: dict[str, Any] = {}
         gains: dict[str, float] = {}
@@ -276,6 +280,7 @@ class InProcessPair:
                 dtype=cs.dtype,
                 goal=goal if role == "front" else None,
                 scan_time_s=scan_time,
+                episode_seed=episode_seed,
             )
             bits[role] = frame_bits(frame)
             if position_xy is not None:

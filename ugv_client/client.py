@@ -2,7 +2,9 @@
 
 Per slot: wait for slot t -> scan -> PointNet++ latent -> LSA with the current k -> UplinkFrame
 -> the downlink answering t -> drive with apply_delay = the stamped T_up it echoes; its next_k is
-the k of slot t + 1.
+the k of slot t + 1. Every frame carries the episode's layout seed (``episode_seed``), which both
+UGVs read from the world's status with the slot (the front sets it with Reset; the rear learns a
+new episode, and its seed, from World.Status), so the proxy keys its channel by the episode.
 
 Fail-safe: a link failure of any kind (Join refused/unreachable, stream broken or ended, no
 downlink within ``service.ugv_downlink_deadline_s``, an edge ``stop``) commands zero velocity at
@@ -162,6 +164,7 @@ class UgvClient:
             slot=info.slot,
             goal=scan.goal,
             scan_time_s=scan.scan_time_s,
+            episode_seed=info.seed,  # the world's (WorldStatus) seed: the front's and the rear's
         )
         t2 = time.perf_counter()
         await self.link.send(step.frame)

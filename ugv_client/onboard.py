@@ -117,8 +117,10 @@ class OnboardStack:
         slot: int,
         goal: Sequence[float] | None,
         scan_time_s: float,
+        episode_seed: int,
     ) -> edge_pb2.UplinkFrame:
-        """x -> its first k LSA coefficients -> the slot's UplinkFrame (no channel stamp)."""
+        """x -> its first k LSA coefficients -> the slot's UplinkFrame (no channel stamp);
+        ``episode_seed`` is the world's layout seed of the episode the scan belongs to."""
         z = self.codec.encode(latent, int(k))
         return build_uplink_frame(
             token=token,
@@ -131,6 +133,7 @@ class OnboardStack:
             dtype=self.dtype,
             goal=goal if self.role == "front" else None,
             scan_time_s=scan_time_s,
+            episode_seed=episode_seed,
         )
 
     def step(
@@ -143,13 +146,21 @@ class OnboardStack:
         slot: int,
         goal: Sequence[float] | None,
         scan_time_s: float,
+        episode_seed: int,
     ) -> OnboardStep:
         """The whole on-board slot: encode the scan and build the frame with ``k`` components."""
         t0 = time.perf_counter()
         x = self.latent(points)
         t1 = time.perf_counter()
         frame = self.frame(
-            x, k=k, token=token, pair_id=pair_id, slot=slot, goal=goal, scan_time_s=scan_time_s
+            x,
+            k=k,
+            token=token,
+            pair_id=pair_id,
+            slot=slot,
+            goal=goal,
+            scan_time_s=scan_time_s,
+            episode_seed=episode_seed,
         )
         t2 = time.perf_counter()
         return OnboardStep(frame=frame, latent=x, encode_s=t1 - t0, compress_s=t2 - t1)

@@ -177,6 +177,7 @@ async def _replay_pair(
                     dtype=spec.dtype,
                     goal=tuple(float(v) for v in trace.goal[i]) if r == "front" else None,
                     scan_time_s=slot / spec.rate_hz,
+                    episode_seed=0,  # no episode: the proxy's channel for layout seed 0
                 )
                 sent_at[(r, slot)] = time.perf_counter()
                 res.k_sum[r] += k[r]

@@ -5,6 +5,11 @@ function of (channel seed, pair id, role, slot) — plus the UGV's position in `
 any process (the proxy, the training env, a test) computes the same g for the same slot without
 sharing state.
 
+Slots restart at 0 every episode, so one channel seed would give every episode the same gain (and
+loss) sequence. Both the proxy and the in-process pair therefore run the channel of
+``episode_channel(settings, layout seed)``: the proxy reads the layout seed from the frame
+(``UplinkFrame.episode_seed``), the in-process pair knows it from its reset.
+
 Randomness: a Philox counter-based generator keyed by a BLAKE2b hash of those values, read through
 ``random_raw`` (the raw bit stream of a numpy BitGenerator is guaranteed stable across numpy
 versions, unlike ``Generator`` distribution methods), and turned into a uniform in (0, 1) here.
@@ -31,6 +36,19 @@ class ChannelSample:
     rate_bps: float
     bits: int
     t_up_s: float
+
+
+EPISODE_SEED_STRIDE = 1_000_003  # > every layout seed in use: (channel, layout) seeds never collide
+
+
+def episode_channel(channel: ChannelSettings, layout_seed: int) -> ChannelSettings:
+    """The channel settings of one episode: channel seed = ``channel.seed * 1_000_003 + layout
+    seed``, so every episode (layout seed) has its own gain and loss sequence. The one function
+    the proxy (per frame's ``episode_seed``) and the in-process pair (per reset) both use."""
+    seed = int(layout_seed)
+    if seed < 0:
+        raise ValueError(f"layout_seed must be >= 0, got {layout_seed}")
+    return channel.model_copy(update={"seed": int(channel.seed) * EPISODE_SEED_STRIDE + seed})
 
 
 def stable_uniform(*key: object) -> float:

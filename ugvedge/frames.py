@@ -31,6 +31,7 @@ _DTYPE_TO_PROTO: dict[str, int] = {
 }
 _PROTO_TO_DTYPE: dict[int, str] = {v: k for k, v in _DTYPE_TO_PROTO.items()}
 _CHANNEL_FIELD_TAG_BYTES = 1  # field 12, wire type 2: one-byte tag
+_EPISODE_SEED_TAG_BYTES = 1  # field 13, wire type 0: one-byte tag
 
 
 class FrameError(Exception):
@@ -90,10 +91,13 @@ def build_uplink_frame(
     dtype: str,
     goal: Sequence[float] | None,
     scan_time_s: float,
+    episode_seed: int,
 ) -> edge_pb2.UplinkFrame:
     """A frame carrying ``latent_z`` (the k codec coefficients). The goal vector (distance,
     bearing, heading error) is the front UGV's localization: required for the front, refused for
-    the rear. The ChannelStamp is left empty for the proxy to fill."""
+    the rear. ``episode_seed`` is the world's layout seed of the scan's episode (0 for frames of
+    no episode: replayed traces, benchmarks); the proxy keys the channel by it. The ChannelStamp
+    is left empty for the proxy to fill."""
     role_enum = role_to_proto(role)
     if not 1 <= k <= codec.latent_dim:
         raise ValueError(f"k must be in 1..{codec.latent_dim}, got {k}")
@@ -102,6 +106,8 @@ def build_uplink_frame(
         raise ValueError(f"latent_z must have shape ({k},) for k={k}, got {z.shape}")
     if slot < 0:
         raise ValueError(f"slot must be >= 0, got {slot}")
+    if not 0 <= int(episode_seed) < 2**64:
+        raise ValueError(f"episode_seed must be a uint64, got {episode_seed}")
     frame = edge_pb2.UplinkFrame(
         session_token=token,
         pair_id=pair_id,
@@ -113,6 +119,7 @@ def build_uplink_frame(
         codec_id=codec.codec_id,
         codec_version=codec.version,
         scan_time_s=float(scan_time_s),
+        episode_seed=int(episode_seed),
     )
     if role == "front":
         if goal is None:
@@ -134,12 +141,17 @@ def _goal_message(goal: Sequence[float]) -> common_pb2.GoalVector:
 
 # -- sizing --------------------------------------------------------------------------------------
 def frame_bits(frame: edge_pb2.UplinkFrame) -> int:
-    """The frame's real serialized size in bits with its ChannelStamp cleared: the N_b of T_up.
-    Stamp excluded so the bits are the same before and after the proxy stamps them."""
+    """The frame's real serialized size in bits with its ChannelStamp and episode_seed cleared:
+    the N_b of T_up. Both are the emulator's bookkeeping, not what a UGV's radio would carry: the
+    stamp is excluded so the bits are the same before and after the proxy stamps them, the
+    episode seed so a frame's size (and T_up) does not depend on which layout seed an episode has
+    (tag + varint: none for 0, else 2 to 11 bytes) and stays what it was before the field."""
     size = frame.ByteSize()
     if frame.HasField("channel"):
         n = frame.channel.ByteSize()
         size -= _CHANNEL_FIELD_TAG_BYTES + _varint_len(n) + n
+    if frame.episode_seed:
+        size -= _EPISODE_SEED_TAG_BYTES + _varint_len(frame.episode_seed)
     return size * 8
 
 

@@ -4,6 +4,11 @@ Pure (no gRPC, no clock): the proxy's stream pump calls ``UplinkModel.admit`` on
 acts on the ``Admission`` it gets back, so the channel decisions are testable on their own and
 identical to the core's ``ShannonChannel`` for the same settings.
 
+Channel realization: a frame travels on the channel of ``episode_channel(settings,
+frame.episode_seed)`` for its pair, the function the in-process pair (training/pair_loop.py) uses
+per episode, so a distributed run sees the same g(t), loss and T_up as the in-process run, every
+episode, and episodes do not share one gain sequence (slots restart at 0 every episode).
+
 Rayleigh mode needs the UGV's distance to the access point; uplink frames carry no position
 (the proto stays as it is), so the proxy places every UGV at ``channel.nominal_distance_m`` from
 ``channel.access_point_xy``. Levels mode (the paper's experiment, the default) needs no position.
@@ -16,14 +21,14 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal
 
-from ugvedge.channel import ShannonChannel
+from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.config import ChannelSettings
 from ugvedge.frames import FrameError, frame_bits, role_from_proto
 from ugvedge.v1 import edge_pb2
 
 DropReason = Literal["loss", "outage"]
 
-_MAX_CACHED_PAIRS = 4096
+_MAX_CACHED_CHANNELS = 4096  # (pair, episode seed) channels kept; a pair uses one per episode
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,7 @@ class Admission:
     pair_id: str
     role: str
     slot: int
+    episode_seed: int
     bits: int
     gain_db: float
     rate_bps: float
@@ -51,7 +57,8 @@ class Admission:
 
 
 class UplinkModel:
-    """One ShannonChannel per pair (bounded cache), applied to frames as they arrive."""
+    """One ShannonChannel per (pair, episode seed) (bounded LRU cache), applied to frames as
+    they arrive."""
 
     def __init__(self, settings: ChannelSettings, max_hold_s: float) -> None:
         self.settings = settings
@@ -59,17 +66,19 @@ class UplinkModel:
         ap_x, ap_y = settings.access_point_xy
         # Where the proxy assumes a UGV is in rayleigh mode (see module docstring).
         self.nominal_position_xy = (ap_x + settings.nominal_distance_m, ap_y)
-        self._channels: OrderedDict[str, ShannonChannel] = OrderedDict()
+        self._channels: OrderedDict[tuple[str, int], ShannonChannel] = OrderedDict()
 
-    def channel(self, pair_id: str) -> ShannonChannel:
-        ch = self._channels.get(pair_id)
+    def channel(self, pair_id: str, episode_seed: int) -> ShannonChannel:
+        """The channel of ``pair_id`` in the episode of layout ``episode_seed``."""
+        key = (pair_id, int(episode_seed))
+        ch = self._channels.get(key)
         if ch is None:
-            ch = ShannonChannel(self.settings, pair_id)
-            self._channels[pair_id] = ch
-            if len(self._channels) > _MAX_CACHED_PAIRS:
+            ch = ShannonChannel(episode_channel(self.settings, key[1]), pair_id)
+            self._channels[key] = ch
+            if len(self._channels) > _MAX_CACHED_CHANNELS:
                 self._channels.popitem(last=False)
         else:
-            self._channels.move_to_end(pair_id)
+            self._channels.move_to_end(key)
         return ch
 
     def admit(self, frame: edge_pb2.UplinkFrame) -> Admission:
@@ -80,7 +89,8 @@ class UplinkModel:
         role = role_from_proto(frame.role)
         slot = int(frame.slot)
         bits = frame_bits(frame)
-        ch = self.channel(frame.pair_id)
+        episode_seed = int(frame.episode_seed)
+        ch = self.channel(frame.pair_id, episode_seed)
         position = self.nominal_position_xy if self.settings.mode == "rayleigh" else None
         sample = ch.sample(role, slot, bits, position)
         drop: DropReason | None = None
@@ -92,6 +102,7 @@ class UplinkModel:
             pair_id=frame.pair_id,
             role=role,
             slot=slot,
+            episode_seed=episode_seed,
             bits=bits,
             gain_db=sample.gain_db,
             rate_bps=sample.rate_bps,

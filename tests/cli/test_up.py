@@ -105,9 +105,8 @@ def test_stand_in_models_are_labelled(tmp_path: Path) -> None:
 def test_up_runs_an_episode_serves_stats_and_stops_cleanly(tmp_path: Path) -> None:
     args, ports = _globals(tmp_path)
     seed = load_settings().seeds.evaluation[0]
-    # the in-process pair keys its channel by the layout seed (training/pair_loop.py
-    # episode_channel, base seed 0); give this run's proxy that seed for its one episode
-    args += ["--set", f"channel.seed={seed}"]
+    # the proxy keys its channel by the frames' episode (layout) seed, as the in-process pair
+    # does (ugvedge.channel.episode_channel): the default settings on both sides agree
     # lock-step must not depend on how busy this machine is: wall-clock deadlines out of reach
     args += ["--set", "edge.slot_deadline_s=5", "--set", "service.world_slot_deadline_s=10",
              "--set", "service.ugv_downlink_deadline_s=8"]  # fmt: skip

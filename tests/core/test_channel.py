@@ -38,6 +38,7 @@ def _front_frame_k127(codec: LsaCodec):
         dtype="float32",
         goal=(7.5, 0.3, -0.2),
         scan_time_s=12.3,
+        episode_seed=200_003,
     )
 
 
@@ -63,9 +64,11 @@ def test_t_up_real_frame_bits_k127_float32(codec: LsaCodec) -> None:
     frame = _front_frame_k127(codec)
     # Exact composition of the serialized front frame (bytes: tag + length + value):
     # payload 1+2+508, token 1+1+32, pair_id 1+1+9, role 2, slot 2, k 2, dtype 2,
-    # codec_id 1+1+3, codec_version 1+1+16, goal 1+1+3*5, scan_time_s 1+8
+    # codec_id 1+1+3, codec_version 1+1+16, goal 1+1+3*5, scan_time_s 1+8; episode_seed (1+3)
+    # is on the wire but not counted (emulator bookkeeping, like the stamp: frames.frame_bits)
     expected_bytes = 511 + 34 + 11 + 2 + 2 + 2 + 2 + 5 + 18 + 17 + 9
     assert frame_bits(frame) == expected_bytes * 8 == 4904
+    assert frame.ByteSize() == expected_bytes + 4
     ch = ShannonChannel(ChannelSettings(), "pair-0000")
     t_low = ch.t_up_s(frame_bits(frame), -30.0)
     t_high = ch.t_up_s(frame_bits(frame), 30.0)

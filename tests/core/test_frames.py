@@ -33,7 +33,7 @@ def codec() -> LsaCodec:
     return LsaCodec.fit(rng.random((400, 128)).astype(np.float32))
 
 
-def make(codec, *, role="front", k=20, dtype="float32", slot=5, x=None):
+def make(codec, *, role="front", k=20, dtype="float32", slot=5, x=None, episode_seed=200_003):
     x = np.linspace(0.1, 0.9, 128, dtype=np.float32) if x is None else x
     return build_uplink_frame(
         token=secrets.token_urlsafe(24),
@@ -46,6 +46,7 @@ def make(codec, *, role="front", k=20, dtype="float32", slot=5, x=None):
         dtype=dtype,
         goal=(4.0, 0.5, -0.1) if role == "front" else None,
         scan_time_s=0.5,
+        episode_seed=episode_seed,
     )
 
 
@@ -76,6 +77,7 @@ def test_goal_only_for_front(codec: LsaCodec) -> None:
         codec=codec,
         dtype="float32",
         scan_time_s=0.0,
+        episode_seed=0,
     )
     with pytest.raises(ValueError, match="only the front"):
         build_uplink_frame(role="rear", goal=(1.0, 0.0, 0.0), **common)
@@ -89,6 +91,9 @@ def test_goal_only_for_front(codec: LsaCodec) -> None:
         build_uplink_frame(role="rear", goal=None, **{**common, "k": 0, "latent_z": z[:0]})
     with pytest.raises(ValueError, match="role"):
         build_uplink_frame(role="side", goal=None, **common)
+    for bad in (-1, 2**64):
+        with pytest.raises(ValueError, match="episode_seed"):
+            build_uplink_frame(role="rear", goal=None, **{**common, "episode_seed": bad})
     no_goal = make(codec)
     no_goal.ClearField("goal")
     _expect("INVALID_ARGUMENT", lambda: frame_goal(no_goal))
@@ -101,11 +106,18 @@ def test_goal_only_for_front(codec: LsaCodec) -> None:
     role=st.sampled_from(["front", "rear"]),
     gain=st.floats(-40, 40),
     slot=st.integers(0, 2**40),
+    seed=st.integers(0, 2**64 - 1),
 )
-def test_frame_bits_is_serialized_size_without_stamp(codec, k, dtype, role, gain, slot) -> None:
-    frame = make(codec, role=role, k=k, dtype=dtype, slot=slot)
+def test_frame_bits_is_serialized_size_without_stamp_and_episode_seed(
+    codec, k, dtype, role, gain, slot, seed
+) -> None:
+    frame = make(codec, role=role, k=k, dtype=dtype, slot=slot, episode_seed=seed)
+    assert frame.episode_seed == seed
     before = frame_bits(frame)
-    assert before == len(frame.SerializeToString()) * 8
+    unseeded = make(codec, role=role, k=k, dtype=dtype, slot=slot, episode_seed=0)
+    assert before == frame_bits(unseeded) == len(unseeded.SerializeToString()) * 8
+    seed_bytes = len(edge_pb2.UplinkFrame(episode_seed=seed).SerializeToString())  # tag + varint
+    assert len(frame.SerializeToString()) * 8 == before + 8 * seed_bytes  # on the wire, not N_b
     frame.channel.gain_db = gain
     frame.channel.rate_bps = 1.2345e6
     frame.channel.bits_on_air = before
@@ -114,6 +126,7 @@ def test_frame_bits_is_serialized_size_without_stamp(codec, k, dtype, role, gain
     cleared = edge_pb2.UplinkFrame()
     cleared.CopyFrom(frame)
     cleared.ClearField("channel")
+    cleared.ClearField("episode_seed")
     assert frame_bits(frame) == len(cleared.SerializeToString()) * 8
     assert frame_bits(frame) > paper_bits(k, dtype)
     frame.channel.Clear()  # present but empty stamp: still the same count

@@ -146,6 +146,7 @@ class Ugv:
             dtype="float32",
             goal=GOAL if self.role == "front" else None,
             scan_time_s=slot * 0.1,
+            episode_seed=0,
         )
         if gain_db is not None:
             f.channel.gain_db = gain_db

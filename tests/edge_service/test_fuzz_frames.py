@@ -143,6 +143,7 @@ FLOATS = st.one_of(
 )
 TEXT = st.text(max_size=40)
 UINT32 = st.integers(0, 2**32 - 1)
+UINT64 = st.integers(0, 2**64 - 1)
 
 
 @st.composite
@@ -164,6 +165,7 @@ def fuzz_frame(draw: Any, h: FuzzHarness) -> bytes:
             codec_id=draw(st.one_of(TEXT, st.just(h.codec["front"][0]))),
             codec_version=draw(st.one_of(TEXT, st.just(h.codec["front"][1]))),
             scan_time_s=draw(FLOATS),
+            episode_seed=draw(UINT64),
         )
         if draw(st.booleans()):
             f.goal.distance_m, f.goal.bearing_rad = draw(FLOATS), draw(FLOATS)
@@ -173,7 +175,7 @@ def fuzz_frame(draw: Any, h: FuzzHarness) -> bytes:
     f = build_uplink_frame(
         token=front.token, pair_id="fz", role="front", slot=last + 1, latent_z=z, k=k,
         codec=h.codecs["front"], dtype=draw(st.sampled_from(["float32", "float16"])),
-        goal=GOAL, scan_time_s=0.1 * (last + 1),
+        goal=GOAL, scan_time_s=0.1 * (last + 1), episode_seed=draw(UINT64),
     )  # fmt: skip
     if draw(st.booleans()):
         f.channel.gain_db, f.channel.rate_bps = draw(st.floats(-40, 40)), 1e5

@@ -111,3 +111,46 @@ def test_run_episode_and_summary(pair: InProcessPair) -> None:
     assert 0 < s["compression_ratio"] < 0.01
     with pytest.raises(ValueError):
         pair.set_k(0, 5)
+
+
+def test_frames_carry_the_episode_seed_and_the_proxy_samples_the_same_channel(
+    pair: InProcessPair, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The frames the in-process pair builds carry the episode's layout seed; fed to the
+    proxy's UplinkModel they get exactly the pair's bits, g(t) and T_up, episode after episode
+    (both run ugvedge.channel.episode_channel), and two episodes get different gains."""
+    import math
+
+    import training.pair_loop as pl
+    from simulator.expert import ExpertController
+    from ugvedge import channel as core_channel
+    from uplink_proxy.link import UplinkModel
+
+    assert pl.episode_channel is core_channel.episode_channel  # one function for both paths
+    built: list = []
+    real = pl.build_uplink_frame
+
+    def recording(**kw):
+        built.append(real(**kw))
+        return built[-1]
+
+    monkeypatch.setattr(pl, "build_uplink_frame", recording)
+    proxy = UplinkModel(pair.settings.channel, max_hold_s=math.inf)
+    ex = ExpertController(pair.sim)
+    gains = {}
+    for seed in (100_005, 100_006):
+        fr, seq = pair.reset(seed, k_initial=(9, 40)), []
+        for _ in range(4):
+            for role, frame in zip(("front", "rear"), built[-2:], strict=True):
+                adm = proxy.admit(frame)
+                assert frame.episode_seed == seed and adm.episode_seed == seed
+                assert (adm.slot, adm.role) == (fr.slot, role)
+                assert adm.bits == fr.bits[role]
+                assert adm.gain_db == fr.gain_db[role]
+                assert adm.t_up_s == fr.t_up_s[role]
+                seq.append(adm.gain_db)
+            if pair.apply(fr, pair.expert_commands(fr, ex)) is not None:
+                break
+            fr = pair.sense()
+        gains[seed] = seq
+    assert gains[100_005] != gains[100_006]

@@ -30,19 +30,76 @@ EPISODES = 8  # of the loss test (stand-in policies drop the box within a few sl
 
 
 async def _run_distributed(dist, s, seed: int, episodes: int = 1):
+    """Run ``episodes`` episodes from ``seed`` on a full loopback stack; the proxy's admissions
+    (every frame's pair, role, slot, episode seed, bits, g and T_up) are recorded."""
     world, rec = await dist.start_world(s)
-    proxy = await start_proxy_server(s, serve_metrics=False)
+    admitted: list = []
+    proxy = await start_proxy_server(
+        s, serve_metrics=False, on_forward=lambda f: admitted.append(f.admission),
+        on_drop=admitted.append,
+    )  # fmt: skip
     codecs, policies = load_models(s)
     edge = EdgeInThread(s, codecs=codecs, policies=policies).start()
     clients = dist.start_clients(s, episodes=episodes, seed_start=seed)
     try:
-        await asyncio.wait_for(clients.tasks[0], 120)  # the front ends after its episodes
+        await asyncio.wait_for(clients.tasks[0], 120 * episodes)  # the front ends after them
     finally:
         await clients.stop()
         await proxy.stop(0.2)
         edge.stop()
         await world.stop()
-    return clients, rec
+    return clients, rec, admitted
+
+
+def _run_in_process(dist, s, seeds: list[int]):
+    """The same episodes through InProcessPair (the UGV processes' own encoders and codecs):
+    per-episode stats, every command the world receives as (episode, slot, role, v, w) and
+    every frame's channel as (episode seed, slot, role) -> (bits, g, T_up)."""
+    from training.pair_loop import InProcessPair
+
+    stacks = dist.onboard_stacks(s)
+    codecs, policies = load_models(s)
+    pair = InProcessPair(
+        s,
+        {r: stacks[r].encoder for r in ROLES},
+        {r: stacks[r].codec for r in ROLES},
+        lidar_preset="tiny",
+    )
+    cmds: list = []
+    channel: dict = {}
+    original_set, original_apply = pair.world.set_command, pair.apply
+    episode = 0
+
+    def recording_set(role, linear, angular, apply_at):
+        cmds.append((episode, pair.world.slot, role, float(linear), float(angular)))
+        original_set(role, linear, angular, apply_at)
+
+    def recording_apply(frames, commands):
+        for r in ROLES:
+            key = (pair.seed, frames.slot, r)
+            channel[key] = (frames.bits[r], frames.gain_db[r], frames.t_up_s[r])
+        return original_apply(frames, commands)
+
+    pair.world.set_command = recording_set  # type: ignore[method-assign]
+    pair.apply = recording_apply  # type: ignore[method-assign]
+    strategy = parse_strategy(s.edge.default_strategy, k_min=s.codec.k_min, k_max=s.codec.k_max)
+    stats = []
+    try:
+        for seed in seeds:
+            episode += 1
+            stats.append(
+                pair.run_episode(seed, controller="policies", policies=policies, strategy=strategy)
+            )
+    finally:
+        pair.close()
+    return stats, cmds, channel
+
+
+def _assert_same_commands(dist_cmds: list, local_cmds: list) -> None:
+    assert len(dist_cmds) == len(local_cmds)
+    for a, b in zip(sorted(dist_cmds), sorted(local_cmds), strict=True):
+        assert a[:3] == b[:3]
+        assert a[3:] == pytest.approx(b[3:], abs=1e-6), (a, b)
 
 
 def _shipped_models() -> Path | None:
@@ -59,48 +116,64 @@ def _shipped_models() -> Path | None:
 def test_distributed_run_equals_in_process_pair(
     tmp_path: Path, stand_in_models: Path, dist, models: str
 ):
-    """Same seed -> same outcome, slot count, k and every command the world receives."""
-    from training.pair_loop import InProcessPair, episode_channel
-
+    """Same seed -> same outcome, slot count, k and every command the world receives. The
+    proxy runs the configured channel settings: it keys the channel by the frames' episode
+    seed, as the in-process pair does."""
     models_dir = stand_in_models if models == "stand-in" else _shipped_models()
     if models_dir is None:
         pytest.skip("no trained artifacts shipped in models/ yet")
     s = dist.stack_settings(tmp_path, models_dir)
-    # the in-process pair keys the channel by the layout seed; the proxy is given that seed
-    s_dist = s.model_copy(update={"channel": episode_channel(s.channel, SEED)})
-    clients, rec = asyncio.run(_run_distributed(dist, s_dist, SEED))
+    clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED))
     result = clients.front.stats.episode_results[0]
-    dist_cmds = [(slot, role, v, w) for ep, slot, role, v, w in rec.commands if ep == 1]
+    dist_cmds = [c for c in rec.commands if c[0] == 1]
 
-    stacks = dist.onboard_stacks(s)
-    codecs, policies = load_models(s)
-    pair = InProcessPair(
-        s,
-        {r: stacks[r].encoder for r in ROLES},
-        {r: stacks[r].codec for r in ROLES},
-        lidar_preset="tiny",
-    )
-    local_cmds = []
-    original = pair.world.set_command
-
-    def recording(role, linear, angular, apply_at):
-        local_cmds.append((pair.world.slot, role, float(linear), float(angular)))
-        original(role, linear, angular, apply_at)
-
-    pair.world.set_command = recording  # type: ignore[method-assign]
-    strategy = parse_strategy(s.edge.default_strategy, k_min=s.codec.k_min, k_max=s.codec.k_max)
-    try:
-        st = pair.run_episode(SEED, controller="policies", policies=policies, strategy=strategy)
-    finally:
-        pair.close()
+    (st,), local_cmds, channel = _run_in_process(dist, s, [SEED])
 
     assert result["outcome"] == ("success" if st.success else "failure")
     assert result["reason"] == st.reason
     assert result["slots"] == st.slots > 0
-    assert len(dist_cmds) == len(local_cmds) == 2 * st.slots
-    for a, b in zip(sorted(dist_cmds), sorted(local_cmds), strict=True):
-        assert a[:2] == b[:2]
-        assert a[2:] == pytest.approx(b[2:], abs=1e-6), (a, b)
+    assert len(dist_cmds) == 2 * st.slots
+    _assert_same_commands(dist_cmds, local_cmds)
+    assert {(a.episode_seed, a.slot, a.role) for a in admitted} == set(channel)
+
+
+@pytest.mark.slow
+def test_back_to_back_episodes_distributed_equal_in_process(
+    tmp_path: Path, stand_in_models: Path, dist
+):
+    """Two episodes in a row: every episode has its own channel realization (slots restart at
+    0, the channel is keyed by the episode's layout seed), and the distributed run equals the
+    in-process one in both: outcomes, slot counts, commands and every frame's bits, g and T_up.
+    A fixed k strategy: the distributed edge carries next_k over episodes, the in-process pair
+    starts each at the strategy's initial k (DECISIONS.md), which agree only for fixed k."""
+    s = dist.stack_settings(tmp_path, stand_in_models, edge={"default_strategy": "fixed:20"})
+    seeds = [SEED, SEED + 1]
+    clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED, episodes=2))
+    results = clients.front.stats.episode_results
+    stats, local_cmds, channel = _run_in_process(dist, s, seeds)
+
+    assert [r["seed"] for r in results] == seeds
+    for r, st in zip(results, stats, strict=True):
+        assert (r["outcome"], r["reason"], r["slots"]) == (
+            "success" if st.success else "failure",
+            st.reason,
+            st.slots,
+        )
+        assert st.slots > 0
+    _assert_same_commands([c for c in rec.commands if c[0] in (1, 2)], local_cmds)
+    assert all(a.drop is None for a in admitted)
+    dist_channel = {(a.episode_seed, a.slot, a.role): (a.bits, a.gain_db, a.t_up_s)
+                    for a in admitted}  # fmt: skip
+    assert len(dist_channel) == len(admitted) == 2 * sum(st.slots for st in stats)
+    assert dist_channel.keys() == channel.keys()
+    for key, (bits, g, t_up) in channel.items():
+        got = dist_channel[key]
+        assert got[:2] == (bits, g), key
+        assert got[2] == pytest.approx(t_up, rel=1e-12), key
+    # the two episodes' slots 0.. saw different gains (the same sequence before the fix)
+    n = min(st.slots for st in stats)
+    per_episode = [[channel[(seed, t, r)][1] for t in range(n) for r in ROLES] for seed in seeds]
+    assert per_episode[0] != per_episode[1]
 
 
 def _globals(s) -> list[str]:
@@ -302,18 +375,21 @@ def test_killing_a_ugv_stops_its_partner_and_aborts_the_episode(tmp_path, stand_
         other = dist.start_clients(s1, episodes=1000, seed_start=SEED + 1, pair_id="pair-1")
         try:
             r = rear.rear
-            # (stand-in policies drop the box within a few slots: kill in an episode's first)
+            # (stand-in policies drop the box within 2-3 slots: kill in an episode's first, so
+            # that a slot after the one in flight still comes)
             await _wait(lambda: r.stats.slots >= 3 and r.stats.awaiting_downlink
-                        and world.clock.snapshot().slot <= 1 and not world.clock.snapshot().done,
+                        and world.clock.snapshot().slot == 0 and not world.clock.snapshot().done,
                         180, "pair-0 never got going")  # fmt: skip
             kill_ep, kill_slot = rec.episode, world.clock.snapshot().slot
             n_before = len(rec.commands)
             os.killpg(front_proc.pid, signal.SIGKILL)
             front_proc.wait(10)
             t_kill = time.monotonic()
-            # the rear's next slots come (world deadline) and are answered with stop
-            await _wait(lambda: any(c[2] == "rear" and c[1] >= kill_slot + 2
-                                    for c in rec.commands[n_before:]), 30,
+            # the rear's next slots come (world deadline) and are answered with stop, until the
+            # episode ends (the front's last command holds: the box may drop a slot later)
+            await _wait(lambda: world.clock.snapshot().done
+                        or any(c[2] == "rear" and c[1] >= kill_slot + 2
+                               for c in rec.commands[n_before:]), 30,
                         "the world did not move on")  # fmt: skip
             _check_stopped_within_two_slots(rec, n_before, kill_ep, kill_slot, ["rear"])
             assert r.stats.edge_stops >= 1
@@ -363,22 +439,24 @@ def test_uplink_loss_20pct_reuses_latents_and_late_counts_match_drops(
     equal the drops, less the frames of slots where both frames were dropped (no frame of
     those reaches the edge; both UGVs fail safe and go on with the next slot).
 
-    The proxy's loss is keyed by (channel seed, pair, role, slot) and slots restart every
-    episode (DECISIONS.md), so each seed gives one loss pattern per slot index: seed 11 drops
-    single frames only, seed 21 also both frames of a slot."""
+    The proxy's loss is keyed by (channel seed, pair, episode seed, role, slot)
+    (ugvedge.channel.episode_channel), so each channel seed gives one loss pattern per episode:
+    seed 21 drops single frames only here, seed 11 also both frames of some slots."""
     s = dist.stack_settings(
         tmp_path, stand_in_models, sim={"max_slots": 60},
         channel={"loss_prob": 0.2, "seed": channel_seed},
         service={"ugv_downlink_deadline_s": 2.0}, edge={"slot_deadline_s": 1.0},
     )  # fmt: skip
-    admitted: list = []  # (role, slot, dropped) in the order the proxy admitted them
+    admitted: list = []  # (episode seed, role, slot, dropped) as the proxy admitted them
 
     async def scenario():
         world, rec = await dist.start_world(s)
         proxy = await start_proxy_server(
             s, serve_metrics=False,
-            on_drop=lambda a: admitted.append((a.role, a.slot, True)),
-            on_forward=lambda f: admitted.append((f.admission.role, f.admission.slot, False)),
+            on_drop=lambda a: admitted.append((a.episode_seed, a.role, a.slot, True)),
+            on_forward=lambda f: admitted.append(
+                (f.admission.episode_seed, f.admission.role, f.admission.slot, False)
+            ),
         )  # fmt: skip
         codecs, policies = load_models(s)
         edge = EdgeInThread(s, codecs=codecs, policies=policies).start()
@@ -410,17 +488,12 @@ def test_uplink_loss_20pct_reuses_latents_and_late_counts_match_drops(
     results = clients.front.stats.episode_results
     assert len(results) == EPISODES  # every episode went on to its end and was reported
     assert all(r["outcome"] in ("success", "failure") and r["slots"] > 0 for r in results)
-    # key each admitted frame by (episode, slot): a role's slots restart at 0 per episode, and
-    # a role has one frame in flight at a time, so its admissions come in slot order
+    # key each admitted frame by (episode seed, slot): a role's slots restart at 0 per episode
     drops: dict[tuple[int, int], set[str]] = {}
-    episode, prev = dict.fromkeys(ROLES, 0), dict.fromkeys(ROLES, -1)
-    for role, slot, was_dropped in admitted:
-        if slot <= prev[role]:
-            episode[role] += 1
-        prev[role] = slot
+    for seed, role, slot, was_dropped in admitted:
         if was_dropped:
-            drops.setdefault((episode[role], slot), set()).add(role)
-    assert episode["front"] == episode["rear"] == EPISODES - 1
+            drops.setdefault((seed, slot), set()).add(role)
+    assert {a[0] for a in admitted} == {r["seed"] for r in results}
     n_drop = {r: sum(r in v for v in drops.values()) for r in ROLES}
     both = sum(len(v) == 2 for v in drops.values())
     assert {r: float(n) for r, n in n_drop.items()} == dropped  # the proxy's own counters
@@ -432,7 +505,7 @@ def test_uplink_loss_20pct_reuses_latents_and_late_counts_match_drops(
         assert f'ugvedge_edge_frames_late_total{{role="{role}"}} {float(n)}' in metrics
     assert stats["frames"]["dropped_late"] == 0 and stats["aborted"] == 0
     assert stats["episodes"] == EPISODES
-    if channel_seed == 21:
+    if channel_seed == 11:
         assert both > 0  # the both-lost path is exercised
     print(
         f"loss 20% (seed {channel_seed}): {len(admitted)} frames, "

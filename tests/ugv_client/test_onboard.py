@@ -35,16 +35,18 @@ def _stack(models: Path, role: str) -> OnboardStack:
 def test_step_builds_a_frame_the_edge_decodes(stand_in_models: Path, scan: np.ndarray) -> None:
     stack = _stack(stand_in_models, "front")
     goal = (5.0, 0.2, -0.1)
-    step = stack.step(scan, k=9, token="t" * 32, pair_id="p", slot=4, goal=goal, scan_time_s=0.4)
+    kw = dict(token="t" * 32, pair_id="p", slot=4, goal=goal, scan_time_s=0.4, episode_seed=7)
+    step = stack.step(scan, k=9, **kw)
     x = stack.latent(scan)
     assert np.array_equal(step.latent, x)
     assert step.frame.k == 9 and step.frame.slot == 4 and step.frame.codec_version
+    assert step.frame.episode_seed == 7
     decoded = decode_frame_latent(step.frame, stack.codec, 1, 127)
     expected = stack.codec.decode(stack.codec.encode(x, 9), 9)
     np.testing.assert_allclose(decoded, expected, atol=1e-6)
     assert frame_goal(step.frame) == pytest.approx(goal)
     # more components -> more bits on the uplink
-    big = stack.frame(x, k=100, token="t" * 32, pair_id="p", slot=4, goal=goal, scan_time_s=0.4)
+    big = stack.frame(x, k=100, **kw)
     assert len(big.payload) - len(step.frame.payload) == 91 * 4
     assert frame_bits(big) - frame_bits(step.frame) >= 91 * 32
 
@@ -52,7 +54,9 @@ def test_step_builds_a_frame_the_edge_decodes(stand_in_models: Path, scan: np.nd
 def test_rear_sends_no_goal_and_codec_mismatch_is_refused(stand_in_models: Path) -> None:
     stack = _stack(stand_in_models, "rear")
     x = np.full(128, 0.5, np.float32)
-    f = stack.frame(x, k=3, token="t" * 32, pair_id="p", slot=0, goal=(1, 2, 3), scan_time_s=0)
+    f = stack.frame(
+        x, k=3, token="t" * 32, pair_id="p", slot=0, goal=(1, 2, 3), scan_time_s=0, episode_seed=0
+    )
     assert not f.HasField("goal")
     stack.check_codec("lsa", stack.codec.version)
     with pytest.raises(CodecMismatchError, match="ship the same models"):

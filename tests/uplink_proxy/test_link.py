@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from ugvedge.channel import ShannonChannel
+from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec
 from ugvedge.config import ChannelSettings
 from ugvedge.frames import FrameError, build_uplink_frame, frame_bits
@@ -26,7 +26,9 @@ def codec() -> LsaCodec:
     return LsaCodec.fit(np.random.default_rng(3).random((300, 128)).astype(np.float32))
 
 
-def frame(codec: LsaCodec, *, role: str = "front", slot: int = 0, k: int = 16, pair="p-1"):
+def frame(
+    codec: LsaCodec, *, role: str = "front", slot: int = 0, k: int = 16, pair="p-1", seed: int = 0
+):
     return build_uplink_frame(
         token=secrets.token_urlsafe(24),
         pair_id=pair,
@@ -38,20 +40,23 @@ def frame(codec: LsaCodec, *, role: str = "front", slot: int = 0, k: int = 16, p
         dtype="float32",
         goal=(3.0, 0.1, 0.0) if role == "front" else None,
         scan_time_s=slot * 0.1,
+        episode_seed=seed,
     )
 
 
 def test_admit_matches_shannon_channel(codec: LsaCodec) -> None:
     cs = ChannelSettings(seed=7)
     model = UplinkModel(cs, max_hold_s=5.0)
-    ref = ShannonChannel(cs, "p-1")
+    ref = ShannonChannel(episode_channel(cs, 200_003), "p-1")  # the in-process pair's channel
     for role in ("front", "rear"):
         for slot in range(30):
-            f = frame(codec, role=role, slot=slot, k=1 + slot * 4)
+            f = frame(codec, role=role, slot=slot, k=1 + slot * 4, seed=200_003)
             adm = model.admit(f)
             g = ref.gain_db(role, slot)
             assert (adm.pair_id, adm.role, adm.slot) == ("p-1", role, slot)
-            assert adm.bits == frame_bits(f) == f.ByteSize() * 8
+            assert adm.episode_seed == 200_003
+            unseeded = frame(codec, role=role, slot=slot, k=1 + slot * 4)
+            assert adm.bits == frame_bits(f) == unseeded.ByteSize() * 8  # the seed is not N_b
             assert adm.gain_db == g
             assert adm.rate_bps == pytest.approx(ref.rate_bps(g), rel=1e-12)
             assert adm.t_up_s == pytest.approx(adm.bits / adm.rate_bps, rel=1e-12)
@@ -71,7 +76,7 @@ def test_bits_ignore_a_stamp_the_client_prefilled(codec: LsaCodec) -> None:
 def test_loss_is_the_channels_deterministic_choice(codec: LsaCodec) -> None:
     cs = ChannelSettings(loss_prob=0.4, seed=11)
     model = UplinkModel(cs, max_hold_s=5.0)
-    ref = ShannonChannel(cs, "p-1")
+    ref = ShannonChannel(episode_channel(cs, 0), "p-1")
     drops = [model.admit(frame(codec, role="rear", slot=s)).drop for s in range(200)]
     expected = ["loss" if ref.lost("rear", s) else None for s in range(200)]
     assert drops == expected
@@ -88,7 +93,7 @@ def test_outage_drops_frames_held_beyond_the_max(codec: LsaCodec) -> None:
 def test_rayleigh_uses_the_nominal_distance(codec: LsaCodec) -> None:
     cs = ChannelSettings(mode="rayleigh", access_point_xy=(2.0, -1.0), nominal_distance_m=12.0)
     model = UplinkModel(cs, max_hold_s=1e9)
-    ref = ShannonChannel(cs, "p-1")
+    ref = ShannonChannel(episode_channel(cs, 0), "p-1")
     for slot in range(10):
         adm = model.admit(frame(codec, slot=slot))
         assert adm.gain_db == pytest.approx(ref.gain_db("front", slot, (14.0, -1.0)), abs=1e-12)
@@ -110,9 +115,35 @@ def test_frames_that_name_no_uplink_are_refused(codec: LsaCodec) -> None:
 
 def test_channel_cache_is_bounded(codec: LsaCodec) -> None:
     model = UplinkModel(ChannelSettings(), max_hold_s=5.0)
-    for i in range(5000):
-        model.channel(f"pair-{i}")
+    for i in range(2500):
+        model.channel(f"pair-{i}", 0)
+        model.channel(f"pair-{i}", 1 + i)  # a pair's next episode: another channel
     assert len(model._channels) == 4096
+    assert model.channel("pair-2499", 2500) is model.channel("pair-2499", 2500)
+
+
+def test_episode_seed_keys_the_gain_sequence(codec: LsaCodec) -> None:
+    """Slots restart at 0 every episode: two episodes (layout seeds) of one pair get different
+    gain and loss sequences, the same seed the same ones (in any process: a fresh model), and
+    each is the in-process pair's channel of that episode (ugvedge.channel.episode_channel)."""
+    cs = ChannelSettings(seed=3, loss_prob=0.3)
+
+    def episode(model: UplinkModel, seed: int) -> list[tuple[float, bool]]:
+        return [
+            ((a := model.admit(frame(codec, role=r, slot=t, seed=seed))).gain_db, a.drop is None)
+            for t in range(40)
+            for r in ("front", "rear")
+        ]
+
+    model = UplinkModel(cs, max_hold_s=1e9)
+    a, b = episode(model, 200_003), episode(model, 200_004)
+    assert a != b
+    assert sum(x[0] != y[0] for x, y in zip(a, b, strict=True)) > 40  # most of the 80 gains
+    assert [x[1] for x in a] != [y[1] for y in b]  # the loss pattern, too
+    assert episode(model, 200_003) == a == episode(UplinkModel(cs, max_hold_s=1e9), 200_003)
+    ref = ShannonChannel(episode_channel(cs, 200_004), "p-1")
+    assert [g for g, _ in b] == [ref.gain_db(r, t) for t in range(40) for r in ("front", "rear")]
+    assert [ok for _, ok in b] == [not ref.lost(r, t) for t in range(40) for r in ("front", "rear")]
 
 
 def test_hold_until_never_returns_early_and_ends_near_the_deadline() -> None:

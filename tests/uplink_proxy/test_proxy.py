@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from ugvedge.channel import ShannonChannel
+from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec
 from ugvedge.config import Settings, load_settings
 from ugvedge.frames import build_uplink_frame, frame_bits
@@ -47,11 +47,12 @@ def frame(pair: str, role: str, slot: int, k: int = 127, token: str = TOKEN):
         dtype="float32",
         goal=(5.0, 0.2, -0.1) if role == "front" else None,
         scan_time_s=slot * 0.1,
+        episode_seed=0,  # the proxy runs episode_channel(s.channel, 0) for these frames
     )
 
 
 def slots_with_gain(s: Settings, pair: str, role: str, gain_db: float, n: int) -> list[int]:
-    ch = ShannonChannel(s.channel, pair)
+    ch = ShannonChannel(episode_channel(s.channel, 0), pair)
     out = [slot for slot in range(10_000) if ch.gain_db(role, slot) == gain_db][:n]
     assert len(out) == n
     return out
@@ -129,7 +130,7 @@ def test_hold_matches_t_up_and_stamp_is_exact() -> None:
             assert await call.read() == grpc.aio.EOF
             assert await call.code() == grpc.StatusCode.OK
 
-            ref = ShannonChannel(s.channel, "pair-a")
+            ref = ShannonChannel(episode_channel(s.channel, 0), "pair-a")
             errors = []
             for slot, f in sent.items():
                 got = st.received("pair-a", "front", slot)
@@ -243,7 +244,7 @@ def test_downlink_passes_undelayed_while_an_uplink_frame_is_held() -> None:
 # -- loss, limits, bad frames ---------------------------------------------------------------------
 def test_loss_drops_exactly_the_channels_lost_frames() -> None:
     s = settings({"levels_db": [30.0], "loss_prob": 0.3, "seed": 4})
-    ref = ShannonChannel(s.channel, "pair-l")
+    ref = ShannonChannel(episode_channel(s.channel, 0), "pair-l")
     expected = [slot for slot in range(40) if not ref.lost("rear", slot)]
     assert 15 < len(expected) < 40
 

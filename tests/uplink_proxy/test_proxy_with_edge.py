@@ -10,7 +10,7 @@ import grpc
 import numpy as np
 import pytest
 
-from ugvedge.channel import ShannonChannel
+from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.config import Settings, load_settings
 from ugvedge.frames import build_uplink_frame, frame_bits, role_to_proto
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
@@ -21,6 +21,7 @@ loading = pytest.importorskip("edge_service.loading")
 stand_in = pytest.importorskip("edge_service.stand_in")
 
 GOAL = (4.0, 0.3, -0.2)
+SEED = 200_007  # the layout seed the frames say they belong to
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +51,7 @@ def _frame(edge: Any, token: str, pair: str, role: str, slot: int, k: int):
     return build_uplink_frame(
         token=token, pair_id=pair, role=role, slot=slot, latent_z=z, k=k, codec=codec,
         dtype="float32", goal=GOAL if role == "front" else None, scan_time_s=slot * 0.1,
+        episode_seed=SEED,
     )  # fmt: skip
 
 
@@ -62,7 +64,7 @@ async def _error(coro: Any) -> tuple[grpc.StatusCode, str]:
 @pytest.mark.slow
 def test_slots_flow_through_the_proxy_and_the_edge_echoes_the_stamp(edge: Any) -> None:
     s = proxy_settings()
-    ref = ShannonChannel(s.channel, "pair-px")
+    ref = ShannonChannel(episode_channel(s.channel, SEED), "pair-px")
 
     async def scenario() -> None:
         proxy = await start_proxy_server(

@@ -57,7 +57,7 @@ class ChannelStamp(_message.Message):
     def __init__(self, gain_db: _Optional[float] = ..., rate_bps: _Optional[float] = ..., bits_on_air: _Optional[int] = ..., t_up_s: _Optional[float] = ...) -> None: ...
 
 class UplinkFrame(_message.Message):
-    __slots__ = ("session_token", "pair_id", "role", "slot", "k", "payload", "dtype", "codec_id", "codec_version", "goal", "scan_time_s", "channel")
+    __slots__ = ("session_token", "pair_id", "role", "slot", "k", "payload", "dtype", "codec_id", "codec_version", "goal", "scan_time_s", "channel", "episode_seed")
     SESSION_TOKEN_FIELD_NUMBER: _ClassVar[int]
     PAIR_ID_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
@@ -70,6 +70,7 @@ class UplinkFrame(_message.Message):
     GOAL_FIELD_NUMBER: _ClassVar[int]
     SCAN_TIME_S_FIELD_NUMBER: _ClassVar[int]
     CHANNEL_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_SEED_FIELD_NUMBER: _ClassVar[int]
     session_token: str
     pair_id: str
     role: _common_pb2.Role
@@ -82,7 +83,8 @@ class UplinkFrame(_message.Message):
     goal: _common_pb2.GoalVector
     scan_time_s: float
     channel: ChannelStamp
-    def __init__(self, session_token: _Optional[str] = ..., pair_id: _Optional[str] = ..., role: _Optional[_Union[_common_pb2.Role, str]] = ..., slot: _Optional[int] = ..., k: _Optional[int] = ..., payload: _Optional[bytes] = ..., dtype: _Optional[_Union[PayloadDtype, str]] = ..., codec_id: _Optional[str] = ..., codec_version: _Optional[str] = ..., goal: _Optional[_Union[_common_pb2.GoalVector, _Mapping]] = ..., scan_time_s: _Optional[float] = ..., channel: _Optional[_Union[ChannelStamp, _Mapping]] = ...) -> None: ...
+    episode_seed: int
+    def __init__(self, session_token: _Optional[str] = ..., pair_id: _Optional[str] = ..., role: _Optional[_Union[_common_pb2.Role, str]] = ..., slot: _Optional[int] = ..., k: _Optional[int] = ..., payload: _Optional[bytes] = ..., dtype: _Optional[_Union[PayloadDtype, str]] = ..., codec_id: _Optional[str] = ..., codec_version: _Optional[str] = ..., goal: _Optional[_Union[_common_pb2.GoalVector, _Mapping]] = ..., scan_time_s: _Optional[float] = ..., channel: _Optional[_Union[ChannelStamp, _Mapping]] = ..., episode_seed: _Optional[int] = ...) -> None: ...
 
 class Downlink(_message.Message):
     __slots__ = ("slot", "command", "next_k", "t_up_s", "stop", "stop_reason")

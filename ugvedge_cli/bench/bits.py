@@ -147,6 +147,7 @@ def bench_bits(
                     dtype=dtype,
                     goal=goal,
                     scan_time_s=12.3,
+                    episode_seed=0,
                 )
                 add(f"LSA k={k} {dtype} payload (n_b*k)", role, paper_bits(k, dtype))
                 add(f"LSA k={k} {dtype} UplinkFrame", role, frame_bits(frame))

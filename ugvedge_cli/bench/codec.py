@@ -129,6 +129,7 @@ def bench_codec(
         dtype=s.codec.dtype,
         goal=goal,
         scan_time_s=12.3,
+        episode_seed=0,
     )
     rear = build_uplink_frame(
         token=token,
@@ -141,6 +142,7 @@ def bench_codec(
         dtype=s.codec.dtype,
         goal=None,
         scan_time_s=12.3,
+        episode_seed=0,
     )
     timings = {
         "encode": _percentiles_us(lambda: codec.encode(x, k), iters),

@@ -25,7 +25,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from ugvedge.channel import ShannonChannel
+from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec
 from ugvedge.config import ROLES, Settings
 from ugvedge.frames import build_uplink_frame
@@ -56,7 +56,7 @@ def _plan(
     plan = {}
     for p in range(pairs):
         pair_id = f"bench-{p:04d}"
-        ch = ShannonChannel(s.channel, pair_id)
+        ch = ShannonChannel(episode_channel(s.channel, 0), pair_id)  # the proxy's, seed 0
         token = secrets.token_urlsafe(24)
         for role in ROLES:
             seen: dict[float, int] = defaultdict(int)
@@ -77,6 +77,7 @@ def _plan(
                         dtype=s.codec.dtype,
                         goal=(8.0, 0.3, -0.1) if role == "front" else None,
                         scan_time_s=slot * s.sim.slot_s,
+                        episode_seed=0,  # no episode: the proxy's channel for layout seed 0
                     )
                 )
             plan[(pair_id, role)] = frames
