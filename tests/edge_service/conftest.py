@@ -59,15 +59,15 @@ def start_edge(tmp_path: Path, models_dir: Path) -> Iterator[Callable[..., EdgeI
         e.stop()
 
 
-class UgvStream:
-    """One Control stream driven from blocking code: ``send`` frames, ``recv`` downlinks."""
+class _ControlPump:
+    """A Control stream call fed from a queue, its downlinks (then StopIteration or the
+    RpcError it ended with) pumped into another by a daemon thread."""
 
-    def __init__(self, stub: edge_pb2_grpc.EdgeOffloadStub) -> None:
+    def __init__(self, control: Callable[[Iterator[Any]], Any]) -> None:
         self._out: queue.Queue[Any] = queue.Queue()
         self._in: queue.Queue[Any] = queue.Queue()
-        self._call = stub.Control(iter(self._out.get, None))
-        self._thread = threading.Thread(target=self._pump, daemon=True)
-        self._thread.start()
+        self._call = control(iter(self._out.get, None))
+        threading.Thread(target=self._pump, daemon=True).start()
 
     def _pump(self) -> None:
         try:
@@ -76,6 +76,41 @@ class UgvStream:
             self._in.put(StopIteration())
         except grpc.RpcError as exc:
             self._in.put(exc)
+
+
+class RawStream(_ControlPump):
+    """A Control stream that sends raw bytes (so malformed messages reach the server)."""
+
+    def __init__(self, channel: grpc.Channel) -> None:
+        super().__init__(
+            channel.stream_stream(
+                "/ugvedge.v1.EdgeOffload/Control",
+                request_serializer=lambda b: b,
+                response_deserializer=edge_pb2.Downlink.FromString,
+            )
+        )
+
+    def send(self, data: bytes) -> None:
+        self._out.put(data)
+
+    def next(self, timeout: float = 10.0) -> Any:
+        return self._in.get(timeout=timeout)
+
+    def close(self) -> None:
+        self._out.put(None)
+
+
+@pytest.fixture
+def raw_stream() -> type[RawStream]:
+    """``raw_stream(channel)``: a raw-bytes Control stream (the fuzz tests)."""
+    return RawStream
+
+
+class UgvStream(_ControlPump):
+    """One Control stream driven from blocking code: ``send`` frames, ``recv`` downlinks."""
+
+    def __init__(self, stub: edge_pb2_grpc.EdgeOffloadStub) -> None:
+        super().__init__(stub.Control)
 
     def send(self, frame: edge_pb2.UplinkFrame) -> None:
         self._out.put(frame)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
@@ -33,41 +32,8 @@ from ugvedge.frames import build_uplink_frame
 from ugvedge.v1 import edge_pb2
 
 SC = grpc.StatusCode
-CONTROL = "/ugvedge.v1.EdgeOffload/Control"
 GOAL = (4.0, 0.3, -0.2)
 VALID_PAIRS = ("ok-0", "ok-1")
-
-
-class RawStream:
-    """A Control stream that sends raw bytes (so malformed messages reach the server)."""
-
-    def __init__(self, channel: grpc.Channel) -> None:
-        method = channel.stream_stream(
-            CONTROL,
-            request_serializer=lambda b: b,
-            response_deserializer=edge_pb2.Downlink.FromString,
-        )
-        self._out: queue.Queue[Any] = queue.Queue()
-        self._in: queue.Queue[Any] = queue.Queue()
-        self._call = method(iter(self._out.get, None))
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        try:
-            for dl in self._call:
-                self._in.put(dl)
-            self._in.put(StopIteration())
-        except grpc.RpcError as exc:
-            self._in.put(exc)
-
-    def send(self, data: bytes) -> None:
-        self._out.put(data)
-
-    def next(self, timeout: float = 10.0) -> Any:
-        return self._in.get(timeout=timeout)
-
-    def close(self) -> None:
-        self._out.put(None)
 
 
 # -- the reference model ---------------------------------------------------------------------
@@ -283,8 +249,9 @@ class FuzzSession(RefSession):
 class FuzzHarness:
     """The fuzz pair (front fuzzed, rear a well-behaved companion), valid pairs beside it."""
 
-    def __init__(self, edge: Any, connect: Any) -> None:
+    def __init__(self, edge: Any, connect: Any, raw_stream: Any) -> None:
         self.edge = edge
+        self.raw_stream = raw_stream
         self.codecs = edge.service.codecs
         self.channel = grpc.insecure_channel(edge.grpc_target)
         self.fz = connect(edge, "fz")
@@ -303,7 +270,7 @@ class FuzzHarness:
         self.ref = Reference(
             sessions={s.token: s for s in self.sessions.values()}, codec=self.codec
         )
-        self.stream = RawStream(self.channel)
+        self.stream = self.raw_stream(self.channel)
         self.frames = 0
         self.outcomes: Counter = Counter()
 
@@ -331,7 +298,7 @@ class FuzzHarness:
         assert got.code() == expected, (expected, got.code(), got.details(), data)
         assert got.details(), (expected, data)
         self.stream.close()
-        self.stream = RawStream(self.channel)  # a refused frame ends its stream only
+        self.stream = self.raw_stream(self.channel)  # a refused frame ends its stream only
         self.ref.stream_session = None
 
 
@@ -378,10 +345,10 @@ class ValidPairs(threading.Thread):
             slot += 1
 
 
-def _run_fuzz(start_edge, connect, expected, caplog, n: int) -> None:
+def _run_fuzz(start_edge, connect, expected, raw_stream, caplog, n: int) -> None:
     caplog.set_level(logging.WARNING)
     edge = start_edge(default_strategy="fixed:8", slot_deadline_s=5.0)
-    h = FuzzHarness(edge, connect)
+    h = FuzzHarness(edge, connect, raw_stream)
     for pair in (h.fz, *h.valid.values()):  # every pair mid-episode first
         pair["front"].send(0), pair["rear"].send(0)
         assert pair["front"].stream.recv().slot == pair["rear"].stream.recv().slot == 0
@@ -421,11 +388,11 @@ def _run_fuzz(start_edge, connect, expected, caplog, n: int) -> None:
     print(f"fuzz: {h.frames} frames, verdicts {dict(o)}, valid-pair slots {valid.slots}")
 
 
-def test_fuzz_frames_quick(start_edge, connect, expected, caplog) -> None:
-    _run_fuzz(start_edge, connect, expected, caplog, 200)
+def test_fuzz_frames_quick(start_edge, connect, expected, raw_stream, caplog) -> None:
+    _run_fuzz(start_edge, connect, expected, raw_stream, caplog, 200)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-def test_fuzz_frames_10k(start_edge, connect, expected, caplog) -> None:
-    _run_fuzz(start_edge, connect, expected, caplog, 10_000)
+def test_fuzz_frames_10k(start_edge, connect, expected, raw_stream, caplog) -> None:
+    _run_fuzz(start_edge, connect, expected, raw_stream, caplog, 10_000)
