@@ -4,9 +4,10 @@ One slot, exactly as the distributed run does it (DESIGN.md sections 3, 5, 6, 7)
 
 1. each UGV scans (``WarehouseWorld.scan``) and encodes (``OnboardEncoder``, the UGV client's
    class) to x in [0, 1]^128;
-2. LSA-encodes x with this slot's k (``LsaCodec.encode``) and builds a real ``UplinkFrame``
-   (``ugvedge.frames.build_uplink_frame``, a 32-char placeholder session token, the front UGV's
-   goal vector from its route tracker, the episode's layout seed);
+2. LSA-encodes x with this slot's k and builds a real ``UplinkFrame`` through the UGV client's
+   own ``OnboardStack`` (``latent`` + ``frame``, what the UGV's ``step`` runs; a 32-char
+   placeholder session token, the front UGV's goal vector from its route tracker, the
+   episode's layout seed);
 3. the frame's serialized size (``frame_bits``) and the pair's ``ShannonChannel`` gain for
    (pair, episode seed, role, slot) give T_up, as the proxy stamps it;
 4. the edge side decodes the frame (``decode_frame_latent``, ``frame_goal``) and either runs the
@@ -43,7 +44,6 @@ from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import ROLES, Settings
 from ugvedge.frames import (
     SESSION_TOKEN_CHARS,
-    build_uplink_frame,
     decode_frame_latent,
     frame_bits,
     frame_goal,
@@ -137,7 +137,7 @@ class InProcessPair:
             settings = settings.model_copy(update={"sim": sim})
         self.settings = settings
         self.encoders = encoders
-        self.codecs = codecs
+        self.codecs = codecs  # builds self.stacks: the UGV client's OnboardStack per role
         self.pair_id = pair_id
         self.coherence_slots = int(coherence_slots)
         self.channel = ShannonChannel(settings.channel, pair_id)  # re-keyed per episode
@@ -146,6 +146,20 @@ class InProcessPair:
         self.seed: int | None = None
         self._k = dict.fromkeys(ROLES, settings.codec.k_initial)
         self._last_latent: dict[str, np.ndarray] = {}
+
+    @property
+    def codecs(self) -> dict[str, LsaCodec | PrefixCodec]:
+        return {r: st.codec for r, st in self.stacks.items()}
+
+    @codecs.setter
+    def codecs(self, codecs: dict[str, LsaCodec | PrefixCodec]) -> None:
+        """(Re)build each role's ``OnboardStack``, the class the distributed UGV runs."""
+        from ugv_client.onboard import OnboardStack
+
+        self.stacks = {
+            r: OnboardStack(r, self.encoders[r], codecs[r], dtype=self.settings.codec.dtype)
+            for r in ROLES
+        }
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -262,23 +276,18 @@ class InProcessPair:
         lost: dict[str, bool] = {}
         goal_seen = tuple(float(v) for v in goal)
         for role in ROLES:
-            codec = self.codecs[role]
-            if encode:
-                x[role] = self.encoders[role].encode(scans[role])
-                z = codec.encode(x[role], k[role])
-            else:
-                x[role] = None
-                z = np.zeros(k[role], np.float32)
-            frame = build_uplink_frame(
+            stack = self.stacks[role]
+            codec = stack.codec
+            # encode=False: frame the codec mean instead; a frame's size depends on k alone, so
+            # T_up and the physics are those of the encoded run
+            x[role] = stack.latent(scans[role]) if encode else None
+            frame = stack.frame(
+                x[role] if encode else codec.mean.astype(np.float32),
+                k=k[role],
                 token=PLACEHOLDER_TOKEN,
                 pair_id=self.pair_id,
-                role=role,
                 slot=slot,
-                latent_z=z,
-                k=k[role],
-                codec=codec,
-                dtype=cs.dtype,
-                goal=goal if role == "front" else None,
+                goal=goal,
                 scan_time_s=scan_time,
                 episode_seed=episode_seed,
             )

@@ -463,13 +463,12 @@ def relabel_scans(pair: Any, settings: Settings, path: Path) -> dict[str, np.nda
     with np.load(path) as d:
         data = {k: d[k] for k in d.files}
     offs = {r: np.concatenate([[0], np.cumsum(data[f"len_{r}"])]) for r in ROLES}
+    from ugvedge.channel import ShannonChannel, episode_channel
+
+    seed = int(data["world_seed"])
     pair._last_latent = {r: pair.codecs[r].mean.astype(np.float32) for r in ROLES}
-    pair.channel = __import__("ugvedge.channel", fromlist=["ShannonChannel"]).ShannonChannel(
-        __import__("training.pair_loop", fromlist=["episode_channel"]).episode_channel(
-            settings.channel, int(data["world_seed"])
-        ),
-        pair.pair_id,
-    )
+    # the channel and the frames' episode seed of the recorded episode, as reset(seed) sets them
+    pair.channel = ShannonChannel(episode_channel(settings.channel, seed), pair.pair_id)
     obs = []
     for n in range(len(data["slot"])):
         scans = {r: data[f"scan_{r}"][offs[r][n] : offs[r][n + 1]] for r in ROLES}
@@ -482,6 +481,7 @@ def relabel_scans(pair: Any, settings: Settings, path: Path) -> dict[str, np.nda
             tuple(data["goal"][n]),
             {"front": int(data["k"][n][0]), "rear": int(data["k"][n][1])},
             position_xy={"front": (pos[0], pos[1]), "rear": (pos[2], pos[3])},
+            episode_seed=seed,
         )
         obs.append(fr.control_obs(settings))
     return {"obs": np.asarray(obs, np.float32), "a1": data["a1"], "a2": data["a2"]}

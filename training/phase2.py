@@ -48,10 +48,14 @@ class Phase2Config:
     n_envs: int = 2
     n_steps: int = 512
     batch_size: int = 256
-    n_epochs: int = 5
+    n_epochs: int = 10
     lr: float = 3e-4
-    gamma: float = 0.98
-    ent_coef: float = 0.003
+    # r3's latency term is paid one slot after the k that caused it; a short horizon keeps the
+    # terminal +-10 and the slow box-distance term from drowning it (docs/TRAINING.md)
+    gamma: float = 0.9
+    gae_lambda: float = 0.9
+    ent_coef: float = 0.001
+    head: str = "smooth"  # "smooth": ugvedge.k_policy.SmoothKPolicy; "mlp": SB3's MlpPolicy
     net_arch: tuple[int, ...] = (256, 256)
     checkpoint_every: int = 2048
     eval_every: int = 8192
@@ -63,6 +67,7 @@ class Phase2Config:
     w7: float = 0.2
     coherence_slots: int = 1
     untrained: bool = False
+    init_from: str = ""  # warm start: a pi3 zip whose weights seed a fresh run (the sweep)
 
 
 def _env_fn(settings_json: str, cfg: Phase2Config, rank: int, split: str = "train"):
@@ -170,8 +175,12 @@ def train_phase2(
         model = PPO.load(str(ckpt), env=venv, device="cpu")
         log.info("resumed pi3 from %s at %d steps", ckpt, model.num_timesteps)
     else:
+        if cfg.head not in ("smooth", "mlp"):
+            raise ValueError(f"head must be 'smooth' or 'mlp', got {cfg.head!r}")
+        from ugvedge.k_policy import SmoothKPolicy
+
         model = PPO(
-            "MlpPolicy",
+            SmoothKPolicy if cfg.head == "smooth" else "MlpPolicy",
             venv,
             seed=cfg.seed,
             device="cpu",
@@ -180,11 +189,22 @@ def train_phase2(
             batch_size=cfg.batch_size,
             n_epochs=cfg.n_epochs,
             gamma=cfg.gamma,
+            gae_lambda=cfg.gae_lambda,
             ent_coef=cfg.ent_coef,
             policy_kwargs={"net_arch": list(cfg.net_arch)},
             tensorboard_log=str(run_dir / "tb"),
             verbose=0,
         )
+        if cfg.init_from:
+            # weights only: optimizer, step count and schedules start fresh for this run
+            src = PPO.load(cfg.init_from, device="cpu")
+            if type(src.policy) is not type(model.policy):
+                raise ValueError(
+                    f"--init-from {cfg.init_from}: its policy is {type(src.policy).__name__}, "
+                    f"this run builds {type(model.policy).__name__} (check --head)"
+                )
+            model.policy.load_state_dict(src.policy.state_dict())
+            log.info("pi3 initialised from %s", cfg.init_from)
     t_start = time.perf_counter() - float(state["wall_s"])
 
     class _Cb(BaseCallback):

@@ -1,7 +1,8 @@
 """The UGV's per-slot on-board step, written once: scan -> PointNet++ latent -> LSA k -> frame.
 
-Both the distributed UGV client (ugv_client/client.py) and the in-process pair of training call
-``OnboardStack.step``, so the bits a frame carries, and therefore T_up, are the same in both.
+Both the distributed UGV client (ugv_client/client.py, ``step``) and the in-process pair of
+training (training/pair_loop.py, ``latent`` + ``frame``: the same two calls) build their frames
+here, so the bits a frame carries, and therefore T_up, are the same in both.
 The stack holds the role's encoder and codec basis (the edge must hold the same basis: the Join
 reply names its version and ``check_codec`` refuses a mismatch).
 """

@@ -23,6 +23,10 @@ def sweep_command(
     resume: Annotated[bool, typer.Option("--resume")] = False,
     pi1: Annotated[str | None, typer.Option("--pi1")] = None,
     pi2: Annotated[str | None, typer.Option("--pi2")] = None,
+    init_from: Annotated[
+        str | None,
+        typer.Option("--init-from", help="warm-start every setting from this pi3 zip"),
+    ] = None,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
     """Train pi3 for each (w6, w7) of the paper's Table I, evaluate each, write the table."""
@@ -48,6 +52,7 @@ def sweep_command(
         lidar_preset=preset,
         pi1_path=p1,
         pi2_path=p2,
+        init_from=init_from or "",
     )
     rows = run_sweep(
         s,
@@ -61,8 +66,13 @@ def sweep_command(
     docs = Path(s.paths.docs_dir)
     docs.mkdir(parents=True, exist_ok=True)
     md = table_markdown(rows)
+    start = (
+        f"fine-tuned from `{init_from}` (the main w6 = 0.8, w7 = 0.2 run)"
+        if init_from
+        else "trained from scratch"
+    )
     note = (
-        f"pi3 trained {steps} PPO steps per setting (shorter than the main run), LiDAR "
+        f"pi3 {start}, {steps} PPO steps per setting (shorter than the main run), LiDAR "
         f"{preset}; evaluated on the first {episodes} evaluation seeds.\n\n"
     )
     (docs / "table1.md").write_text("# Table I (weight sweep)\n\n" + note + md)

@@ -169,6 +169,7 @@ def run_phase2(
     n_steps: int,
     coherence: int,
     untrained: bool,
+    ppo: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from training.phase2 import Phase2Config, train_phase2
     from ugvedge.artifacts import ArtifactError, ArtifactStore
@@ -197,6 +198,7 @@ def run_phase2(
         w7=w7,
         coherence_slots=coherence,
         untrained=untrained,
+        **(ppo or {}),
     )
     try:
         summary = train_phase2(settings, run_dir, cfg, resume=resume)
@@ -218,6 +220,10 @@ def run_phase2(
             "w6": w6,
             "w7": w7,
             "coherence_slots": coherence,
+            "ppo": {
+                k: getattr(cfg, k)
+                for k in ("head", "gamma", "gae_lambda", "ent_coef", "n_epochs", "n_steps", "lr")
+            },
             "validation": best_val,
         }
         summary["registered"] = {"pi3": _register(settings, "pi3", Path(summary["best"]), meta)}
@@ -245,6 +251,13 @@ def train_phase2_cmd(
     resume: Annotated[bool, typer.Option("--resume")] = False,
     register: Annotated[bool, typer.Option("--register/--no-register")] = True,
     untrained: Annotated[bool, typer.Option("--untrained", help="tests only")] = False,
+    gamma: Annotated[float, typer.Option("--gamma", min=0.0, max=1.0)] = 0.9,
+    gae_lambda: Annotated[float, typer.Option("--gae-lambda", min=0.0, max=1.0)] = 0.9,
+    ent_coef: Annotated[float, typer.Option("--ent-coef", min=0.0)] = 0.001,
+    n_epochs: Annotated[int, typer.Option("--n-epochs", min=1)] = 10,
+    head: Annotated[
+        str, typer.Option("--head", help="smooth (ugvedge.k_policy) or mlp (SB3's MlpPolicy)")
+    ] = "smooth",
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
     """Phase 2: pi3 (SB3 PPO, MultiDiscrete [127, 127]) with pi1*, pi2* frozen; r3 with w6, w7.
@@ -267,6 +280,13 @@ def train_phase2_cmd(
         n_steps=n_steps,
         coherence=coherence,
         untrained=untrained,
+        ppo={
+            "gamma": gamma,
+            "gae_lambda": gae_lambda,
+            "ent_coef": ent_coef,
+            "n_epochs": n_epochs,
+            "head": head,
+        },
     )
     typer.echo(f"phase2: {out['timesteps']} steps, {out['episodes']} episodes", err=True)
     write_json(out, json_path)

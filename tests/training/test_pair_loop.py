@@ -122,19 +122,20 @@ def test_frames_carry_the_episode_seed_and_the_proxy_samples_the_same_channel(
     import math
 
     import training.pair_loop as pl
+    import ugv_client.onboard as onboard
     from simulator.expert import ExpertController
     from ugvedge import channel as core_channel
     from uplink_proxy.link import UplinkModel
 
     assert pl.episode_channel is core_channel.episode_channel  # one function for both paths
     built: list = []
-    real = pl.build_uplink_frame
+    real = onboard.build_uplink_frame  # the pair frames through the UGV's OnboardStack
 
     def recording(**kw):
         built.append(real(**kw))
         return built[-1]
 
-    monkeypatch.setattr(pl, "build_uplink_frame", recording)
+    monkeypatch.setattr(onboard, "build_uplink_frame", recording)
     proxy = UplinkModel(pair.settings.channel, max_hold_s=math.inf)
     ex = ExpertController(pair.sim)
     gains = {}
