@@ -4,7 +4,7 @@ Control uses the explicit read/write API: a reader task takes frames off the str
 them to the service, the handler coroutine writes whatever lands in the stream's outbound queue.
 A refused frame turns into ``context.abort`` with its precise status (see service.py for why).
 
-Requests are registered with lenient deserializers (``add_to_server``): bytes that are not a
+Requests are registered with lenient deserializers (``ugvedge.lenient_rpc``): bytes that are not a
 valid message of the method's type reach the handler as ``Undecodable`` and are answered
 INVALID_ARGUMENT with the parser's reason, instead of gRPC's own UNKNOWN "Unexpected
 DecodeError".
@@ -14,65 +14,21 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import grpc
-from google.protobuf.message import DecodeError
 
 from edge_service.service import EdgeService, Rejected
 from edge_service.streams import CLOSE, Abort, Outbound, StreamChannel
+from ugvedge.lenient_rpc import Undecodable, add_edge_offload
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 
 log = logging.getLogger(__name__)
 
-SERVICE = "ugvedge.v1.EdgeOffload"
-
-
-@dataclass(frozen=True)
-class Undecodable:
-    """A request whose bytes did not parse as the method's message type."""
-
-    type_name: str
-    error: str
-
-    @property
-    def message(self) -> str:
-        return f"request is not a valid {self.type_name} message: {self.error}"
-
-
-def _lenient(cls: Any) -> Callable[[bytes], Any]:
-    def parse(data: bytes) -> Any:
-        try:
-            return cls.FromString(data)
-        except (DecodeError, ValueError, RuntimeError) as exc:
-            return Undecodable(cls.DESCRIPTOR.full_name, str(exc) or type(exc).__name__)
-
-    return parse
-
 
 def add_to_server(servicer: EdgeOffloadServicer, server: grpc.aio.Server) -> None:
-    """``add_EdgeOffloadServicer_to_server`` with the lenient request deserializers."""
-    handlers = {
-        "Join": grpc.unary_unary_rpc_method_handler(
-            servicer.Join,
-            request_deserializer=_lenient(edge_pb2.JoinRequest),
-            response_serializer=edge_pb2.JoinReply.SerializeToString,
-        ),
-        "Control": grpc.stream_stream_rpc_method_handler(
-            servicer.Control,
-            request_deserializer=_lenient(edge_pb2.UplinkFrame),
-            response_serializer=edge_pb2.Downlink.SerializeToString,
-        ),
-        "ReportEpisode": grpc.unary_unary_rpc_method_handler(
-            servicer.ReportEpisode,
-            request_deserializer=_lenient(edge_pb2.EpisodeReport),
-            response_serializer=edge_pb2.EpisodeAck.SerializeToString,
-        ),
-    }
-    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
-    server.add_registered_method_handlers(SERVICE, handlers)
+    """Register the servicer with the lenient request deserializers (ugvedge/lenient_rpc.py)."""
+    add_edge_offload(servicer, server)
 
 
 class EdgeOffloadServicer(edge_pb2_grpc.EdgeOffloadServicer):

@@ -293,7 +293,7 @@ class KSelectEnv(_PairEnv):
             r3, d_box, t_norm = k_reward(st, (0.0, 0.0), rw, self.pair.sim)
             obs = fr.k_obs(self.settings)
             info.update(success=outcome.success, reason=outcome.reason)
-        reward = r3 + terminal_reward(outcome, rw)
+        reward = r3 + terminal_reward(outcome, rw, success_bonus=rw.k_success_bonus)
         info.update(r3=r3, d_box=d_box, t_up_norm=t_norm)
         terminated = outcome is not None and outcome.reason != "timeout"
         truncated = outcome is not None and outcome.reason == "timeout"

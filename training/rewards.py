@@ -23,6 +23,11 @@ r3 (pi3, k selection) = -(w6 * d_box / D + w7 * max(T_up^f, T_up^r) / T_ref)
 Terminal terms (added, not in the paper, needed because failing early would otherwise end the
 stream of per-slot costs and look *better* than finishing): on success +``reward.success_bonus``,
 on box_dropped / collision / timeout -``reward.failure_penalty`` (both in settings.reward).
+Phase 2 (pi3) uses ``reward.k_success_bonus`` (0) instead of the success bonus: with pi1*, pi2*
+frozen nearly every episode succeeds whatever k is chosen, and s3 carries no goal distance, so a
++10 at an unpredictable last slot is pure critic variance that, after PPO's advantage
+normalization, drowns r3's per-slot latency term (the first pi3 runs, docs/TRAINING.md); the
+failure penalty stays, since failing early must not look cheaper than finishing.
 """
 
 from __future__ import annotations
@@ -81,8 +86,12 @@ def k_reward(
     return -(rw.w6 * d_box + rw.w7 * t_norm), d_box, t_norm
 
 
-def terminal_reward(outcome: Outcome | None, rw: RewardSettings) -> float:
-    """+success_bonus on success, -failure_penalty on any failure, 0 while running."""
+def terminal_reward(
+    outcome: Outcome | None, rw: RewardSettings, *, success_bonus: float | None = None
+) -> float:
+    """+success_bonus (``rw.success_bonus`` unless given) on success, -failure_penalty on any
+    failure, 0 while running."""
     if outcome is None:
         return 0.0
-    return rw.success_bonus if outcome.success else -rw.failure_penalty
+    bonus = rw.success_bonus if success_bonus is None else success_bonus
+    return bonus if outcome.success else -rw.failure_penalty

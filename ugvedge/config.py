@@ -175,6 +175,12 @@ class RewardSettings(BaseModel):
     spacing_scale_m: float = Field(0.1, gt=0, description="r2: spacing errors / this, clip 1")
     t_up_scale_s: float = Field(0.2, gt=0, description="r3: max(T_up) / this, clipped to 1")
     success_bonus: float = Field(10.0, ge=0, description="terminal reward on success")
+    k_success_bonus: float = Field(
+        0.0,
+        ge=0,
+        description="phase 2 (pi3): terminal reward on success; 0: nearly every episode succeeds "
+        "whatever k, so a bonus is variance the critic cannot place (s3 has no goal distance)",
+    )
     failure_penalty: float = Field(10.0, ge=0, description="terminal cost on any failure")
 
 

@@ -63,6 +63,11 @@ class ProxyMetrics:
             buckets=ERROR_BUCKETS_S,
             registry=r,
         )
+        self.frames_invalid = Counter(
+            "ugvedge_proxy_frames_invalid",
+            "Uplink requests that were no valid UplinkFrame (answered INVALID_ARGUMENT)",
+            registry=r,
+        )
         self.order_waits = Counter(
             "ugvedge_proxy_order_waits",
             "Frames sent after their own deadline because the previous frame of the stream "

@@ -14,6 +14,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from ugvedge.config import Settings
+from ugvedge.lenient_rpc import add_edge_offload
 from ugvedge.tls import add_port, aio_channel
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.link import Admission, UplinkModel
@@ -112,7 +113,7 @@ async def start_proxy_server(
         on_drop=on_drop,
     )
     server = grpc.aio.server(options=server_options(settings))
-    edge_pb2_grpc.add_EdgeOffloadServicer_to_server(servicer, server)
+    add_edge_offload(servicer, server)  # bytes that are no message: INVALID_ARGUMENT, not UNKNOWN
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

@@ -13,8 +13,9 @@ Each Control stream opens one upstream Control stream and runs three tasks:
 - ``_read_downlink``: puts every upstream downlink straight into the handler's outbound queue
   (no hold: the paper neglects the downlink).
 The handler coroutine writes downlinks to the client and ends the stream with the upstream's
-final status, or with the proxy's own (INVALID_ARGUMENT for a frame that names no pair/role,
-RESOURCE_EXHAUSTED for a client that outruns its holds). Streams share nothing but the event
+final status, or with the proxy's own (INVALID_ARGUMENT for bytes that are no UplinkFrame, see
+ugvedge/lenient_rpc.py, or a frame that names no pair/role; RESOURCE_EXHAUSTED for a client that
+outruns its holds). Streams share nothing but the event
 loop, so a long hold on one never delays another. A client cancel cancels the upstream call.
 """
 
@@ -30,6 +31,7 @@ from typing import Any
 import grpc
 
 from ugvedge.frames import FrameError
+from ugvedge.lenient_rpc import Undecodable
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.hold import hold_until, now
 from uplink_proxy.link import Admission, UplinkModel
@@ -126,6 +128,8 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
         return await self._unary(self.stub.ReportEpisode, request, context)
 
     async def _unary(self, method: Any, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        if isinstance(request, Undecodable):  # not forwarded: the proxy answers it itself
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"proxy: {request.message}")
         try:
             return await method(request, **_call_kwargs(context))
         except grpc.aio.AioRpcError as exc:
@@ -182,6 +186,10 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
                     # reaches the edge as a cancel, not as a clean half-close.
                     await asyncio.sleep(HALF_CLOSE_GRACE_S)
                     held.put_nowait(_CLIENT_EOF)
+                    return
+                if isinstance(frame, Undecodable):
+                    self.metrics.frames_invalid.inc()
+                    await out.put(_End(grpc.StatusCode.INVALID_ARGUMENT, f"proxy: {frame.message}"))
                     return
                 try:
                     adm = self.model.admit(frame)

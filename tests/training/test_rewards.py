@@ -79,3 +79,10 @@ def test_terminal_terms() -> None:
     assert terminal_reward(Outcome(True, "success"), RW) == RW.success_bonus
     for reason in ("box_dropped", "collision", "timeout"):
         assert terminal_reward(Outcome(False, reason), RW) == -RW.failure_penalty
+
+
+def test_phase2_terminal_uses_its_own_success_bonus() -> None:
+    assert RW.k_success_bonus == 0.0
+    ok, bad = Outcome(True, "success"), Outcome(False, "box_dropped")
+    assert terminal_reward(ok, RW, success_bonus=RW.k_success_bonus) == 0.0
+    assert terminal_reward(bad, RW, success_bonus=RW.k_success_bonus) == -RW.failure_penalty

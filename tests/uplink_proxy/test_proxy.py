@@ -354,6 +354,37 @@ class StrictSink(RecordingSink):
             raise
 
 
+def test_bytes_that_are_no_message_get_invalid_argument_from_the_proxy() -> None:
+    """Undecodable requests are answered by the proxy itself (not UNKNOWN, not forwarded)."""
+
+    async def scenario() -> None:
+        async with Stack(settings()) as st:
+            raw_control = st.channel.stream_stream(
+                "/ugvedge.v1.EdgeOffload/Control",
+                request_serializer=lambda b: b,
+                response_deserializer=edge_pb2.Downlink.FromString,
+            )
+            call = raw_control()
+            await call.write(b"\xff\xff\xff")  # a truncated varint field
+            with pytest.raises(grpc.aio.AioRpcError) as info:
+                await call.read()
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "proxy: request is not a valid ugvedge.v1.UplinkFrame" in info.value.details()
+            raw_join = st.channel.unary_unary(
+                "/ugvedge.v1.EdgeOffload/Join",
+                request_serializer=lambda b: b,
+                response_deserializer=edge_pb2.JoinReply.FromString,
+            )
+            with pytest.raises(grpc.aio.AioRpcError) as info:
+                await raw_join(b"\x0a\x05ab")  # a length-delimited field cut short
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "ugvedge.v1.JoinRequest" in info.value.details()
+            assert st.sink.received == []
+            assert st.proxy.metrics.frames_invalid._value.get() == 1
+
+    run(scenario())
+
+
 def test_join_and_report_episode_pass_through_with_their_errors() -> None:
     async def scenario() -> None:
         async with Stack(settings(), StrictSink()) as st:
