@@ -271,6 +271,11 @@ class EdgeSettings(BaseModel):
         "stored as aborted (its partner is told to stop at once)",
     )
     torch_threads: int = 1
+    gc_freeze: bool = Field(
+        True,
+        description="`ugvedge edge`: freeze the startup heap out of the garbage collector once "
+        "serving (ugvedge/gc_tuning.py: full collections of it stall every slot)",
+    )
     batched: bool = Field(True, description="one forward per policy per batch (False: per slot)")
     max_batch: int = Field(1024, gt=0, description="most slots in one inference batch")
     strategy_seed: int = Field(0, description="seed of the `random` k strategy")

@@ -99,6 +99,10 @@ def edge(
         fail(str(exc))
 
     def _ready(server: EdgeServer) -> None:
+        if settings.edge.gc_freeze:
+            from ugvedge.gc_tuning import freeze_startup_heap
+
+            freeze_startup_heap()  # before the ready file: a bench starts measuring after it
         if server.new_admin_token is not None:
             # shown once, to whoever started the edge (not logged; the file keeps it, mode 600)
             typer.echo(f"admin token (new, printed once): {server.new_admin_token}", err=True)
