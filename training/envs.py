@@ -14,7 +14,14 @@
   edge's ``infer_batch``. observation s3 = k_observation (258), action MultiDiscrete([127, 127])
   -> (k_f, k_r) = action + 1 for the NEXT slot, exactly as the edge's drl strategy answers.
   Reward r3 of the next slot: -(w6 * d_box(s_{t+1}) + w7 * max T_up(t+1)) normalized, the T_up
-  being that of the frames sent with the chosen k, + terminal terms.
+  being that of the frames sent with the chosen k, + terminal terms (``k_success_bonus``).
+  ``shaping_gamma`` (phase-2 training sets it to PPO's gamma) adds the potential-based term
+  gamma * Phi(s_{t+1}) - Phi(s_t), Phi = -w6 * d_box / D / (1 - gamma) (Ng et al. 1999: the
+  optimal policy is unchanged; Phi of the final state is kept, so failing far from the zone is
+  not rewarded). It turns the w6 level, which s3 cannot see (no goal distance in it), into
+  progress per slot, so the critic's return no longer depends on where in the route a slot is
+  and the w7 latency term is no longer drowned by value error. ``info["r3"]`` is the paper's
+  r3 alone (what the CSV and the figures report).
 
 Episodes draw their layout seed from ``split`` with the env's seeded RNG (``reset(seed=...)``);
 ``options={"world_seed": S}`` forces a layout (evaluation).
@@ -243,12 +250,17 @@ class KSelectEnv(_PairEnv):
         coherence_slots: int = 1,
         untrained: bool = False,
         render_mode: str | None = None,
+        shaping_gamma: float | None = None,
     ) -> None:
         super().__init__(
             settings, pair, models_dir, lidar_preset, split, coherence_slots, untrained, render_mode
         )
         from edge_service.strategies import DrlStrategy, FixedStrategy
 
+        if shaping_gamma is not None and not 0.0 < shaping_gamma < 1.0:
+            raise ValueError(f"shaping_gamma must be in (0, 1), got {shaping_gamma}")
+        self.shaping_gamma = shaping_gamma
+        self._phi = 0.0
         if policies is None:
             policies = control_policies(pi1_path, pi2_path, self.settings, models_dir)
         self.policies = policies
@@ -264,7 +276,15 @@ class KSelectEnv(_PairEnv):
         super().reset(seed=seed)
         self.world_seed = self._layout_seed(options)
         self.frames = self.pair.reset(self.world_seed)
+        self._phi = self._potential(self.pair.world.state())
         return self.frames.k_obs(self.settings), {"world_seed": self.world_seed}
+
+    def _potential(self, st: Any) -> float:
+        """Phi(s) = -w6 * d_box(s) / D / (1 - gamma): see ``shaping`` in the module docstring."""
+        if self.shaping_gamma is None:
+            return 0.0
+        _, d_box, _ = k_reward(st, (0.0, 0.0), self.settings.reward, self.pair.sim)
+        return -self.settings.reward.w6 * d_box / (1.0 - self.shaping_gamma)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         assert self.frames is not None, "reset() first"
@@ -294,6 +314,10 @@ class KSelectEnv(_PairEnv):
             obs = fr.k_obs(self.settings)
             info.update(success=outcome.success, reason=outcome.reason)
         reward = r3 + terminal_reward(outcome, rw, success_bonus=rw.k_success_bonus)
+        if self.shaping_gamma is not None:  # potential-based: the optimal pi3 is unchanged
+            phi = self._potential(st)
+            reward += self.shaping_gamma * phi - self._phi
+            self._phi = phi
         info.update(r3=r3, d_box=d_box, t_up_norm=t_norm)
         terminated = outcome is not None and outcome.reason != "timeout"
         truncated = outcome is not None and outcome.reason == "timeout"

@@ -56,6 +56,7 @@ class Phase2Config:
     gae_lambda: float = 0.9
     ent_coef: float = 0.001
     head: str = "smooth"  # "smooth": ugvedge.k_policy.SmoothKPolicy; "mlp": SB3's MlpPolicy
+    shaping: bool = True  # potential-based shaping of the w6 term (training/envs.py, KSelect)
     net_arch: tuple[int, ...] = (256, 256)
     checkpoint_every: int = 2048
     eval_every: int = 8192
@@ -86,6 +87,7 @@ def _env_fn(settings_json: str, cfg: Phase2Config, rank: int, split: str = "trai
             split=split,
             coherence_slots=cfg.coherence_slots,
             untrained=cfg.untrained,
+            shaping_gamma=cfg.gamma if cfg.shaping else None,
         )
         env.reset(seed=cfg.seed * 1000 + rank)
         return env
@@ -112,9 +114,9 @@ def validate_pi3(
             tot, n = 0.0, 0
             while not done:
                 a, _ = model.predict(obs, deterministic=True)
-                obs, r, term, trunc, info = env.step(a)
+                obs, _r, term, trunc, info = env.step(a)
                 ks.append((info["k"]["front"], info["k"]["rear"]))
-                tot += r
+                tot += info["r3"]  # the paper's r3, without terminal or shaping terms
                 n += 1
                 done = term or trunc
             wins += int(info.get("success", False))
@@ -221,14 +223,10 @@ def train_phase2(
             self.last_eval = int(state["timesteps"])
 
         def _on_step(self) -> bool:
-            infos, rewards, dones = (
-                self.locals["infos"],
-                self.locals["rewards"],
-                self.locals["dones"],
-            )
-            for i, (info, r, d) in enumerate(zip(infos, rewards, dones, strict=True)):
+            infos, dones = self.locals["infos"], self.locals["dones"]
+            for i, (info, d) in enumerate(zip(infos, dones, strict=True)):
                 a = self.acc[i]
-                a["r"] += float(r)
+                a["r"] += float(info["r3"])  # the paper's r3 (the agent also got shaping)
                 a["n"] += 1
                 a["kf"] += info["k"]["front"]
                 a["kr"] += info["k"]["rear"]

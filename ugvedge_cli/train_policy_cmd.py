@@ -222,7 +222,8 @@ def run_phase2(
             "coherence_slots": coherence,
             "ppo": {
                 k: getattr(cfg, k)
-                for k in ("head", "gamma", "gae_lambda", "ent_coef", "n_epochs", "n_steps", "lr")
+                for k in ("head", "gamma", "gae_lambda", "ent_coef", "n_epochs", "n_steps")
+                + ("lr", "shaping")
             },
             "validation": best_val,
         }
@@ -258,6 +259,10 @@ def train_phase2_cmd(
     head: Annotated[
         str, typer.Option("--head", help="smooth (ugvedge.k_policy) or mlp (SB3's MlpPolicy)")
     ] = "smooth",
+    shaping: Annotated[
+        bool,
+        typer.Option("--shaping/--no-shaping", help="potential-based shaping of r3's w6 term"),
+    ] = True,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
     """Phase 2: pi3 (SB3 PPO, MultiDiscrete [127, 127]) with pi1*, pi2* frozen; r3 with w6, w7.
@@ -286,6 +291,7 @@ def train_phase2_cmd(
             "ent_coef": ent_coef,
             "n_epochs": n_epochs,
             "head": head,
+            "shaping": shaping,
         },
     )
     typer.echo(f"phase2: {out['timesteps']} steps, {out['episodes']} episodes", err=True)

@@ -60,6 +60,42 @@ def test_k_select_env_check_env(tiny_settings: Settings, control_policy_paths) -
         env.close()
 
 
+def test_k_select_shaping_is_the_potential_difference(
+    tiny_settings: Settings, control_policy_paths
+) -> None:
+    """reward = r3 + terminal + gamma * Phi(s') - Phi(s), Phi = -w6 * d_box / (1 - gamma)."""
+    gamma = 0.9
+    w6 = tiny_settings.reward.w6
+    env = KSelectEnv(
+        tiny_settings,
+        pi1_path=control_policy_paths["pi1"],
+        pi2_path=control_policy_paths["pi2"],
+        untrained=True,
+        lidar_preset="tiny",
+        shaping_gamma=gamma,
+    )
+    try:
+        env.reset(seed=3)
+        phi = env._phi
+        assert phi < 0.0  # the box starts away from the zone
+        for _ in range(5):
+            _, r, term, trunc, info = env.step(np.array([19, 19]))
+            phi_next = -w6 * info["d_box"] / (1.0 - gamma)
+            rw = tiny_settings.reward
+            terminal = 0.0
+            if "reason" in info:  # the episode ended: its terminal term (phase 2's bonus)
+                terminal = rw.k_success_bonus if info["success"] else -rw.failure_penalty
+            expected = info["r3"] + terminal + gamma * phi_next - phi
+            assert r == pytest.approx(expected, abs=1e-9)
+            phi = phi_next
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="shaping_gamma"):
+        KSelectEnv(tiny_settings, policies=object(), shaping_gamma=1.0)
+
+
 def test_envs_are_seeded_and_registered(tiny_settings: Settings) -> None:
     assert PAIR_CONTROL_ID in gym.registry and K_SELECT_ID in gym.registry
     pair = untrained_pair(tiny_settings, lidar_preset="tiny", corpus_slots=5)
