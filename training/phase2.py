@@ -295,8 +295,12 @@ def train_phase2(
                 reset_num_timesteps=not (resume and ckpt.exists()),
                 tb_log_name="pi3",
             )
+        else:  # resumed a finished run (e.g. to register it): the callback never got the model
+            cb.init_callback(model)
+            cb.num_timesteps = int(model.num_timesteps)
         cb._checkpoint()
-        if cfg.eval_every:
+        last = state["val"][-1]["timestep"] if state["val"] else None
+        if cfg.eval_every and last != int(model.num_timesteps):  # not twice for one step count
             cb._validate()
     finally:
         venv.close()

@@ -112,6 +112,12 @@ def test_phase1_then_phase2_smoke_with_resume(tmp_path: Path) -> None:
     s2 = json.loads((tmp_path / "b.json").read_text())
     assert s2["timesteps"] == 64 and s2["val"]
     load_ppo("pi3", p2 / "best.zip")
+    # resuming a finished run (how a run started with --no-register gets registered later)
+    # trains nothing and does not validate the same step count twice
+    res = run.invoke(app, [*base2, "--steps", "64", "--resume", "--json", str(tmp_path / "c.json")])
+    assert res.exit_code == 0, res.output
+    s3 = json.loads((tmp_path / "c.json").read_text())
+    assert s3["timesteps"] == 64 and s3["val"] == s2["val"]
     rows = _rows(p2 / "episodes.csv")
     assert rows and all(1 <= float(r["mean_k_front"]) <= 127 for r in rows)
 
