@@ -301,6 +301,10 @@ class EdgeStore:
             with conn:
                 for key, b in buckets.items():
                     self._merge_bucket(conn, key, b)
+                    # hand the GIL back between buckets: a flush of 200 pairs is ~12 ms of
+                    # mostly GIL-holding work, and without this the event loop's thread gets
+                    # the GIL only every switch interval (5 ms) meanwhile
+                    time.sleep(0)
         except Exception:
             # Put the counts back so that a transient failure (disk full, locked) loses nothing.
             with self._lock:
