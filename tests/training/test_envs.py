@@ -40,14 +40,20 @@ def test_pair_control_env_check_env(tiny_settings: Settings, controlled: str) ->
         env.close()
 
 
-def test_k_select_env_check_env(tiny_settings: Settings, control_policy_paths) -> None:
-    env = KSelectEnv(
-        tiny_settings,
-        pi1_path=control_policy_paths["pi1"],
-        pi2_path=control_policy_paths["pi2"],
+def _k_select(settings: Settings, paths: dict, **kwargs) -> KSelectEnv:
+    """KSelect with the module's untrained control policies at the tiny LiDAR preset."""
+    return KSelectEnv(
+        settings,
+        pi1_path=paths["pi1"],
+        pi2_path=paths["pi2"],
         untrained=True,
         lidar_preset="tiny",
+        **kwargs,
     )
+
+
+def test_k_select_env_check_env(tiny_settings: Settings, control_policy_paths) -> None:
+    env = _k_select(tiny_settings, control_policy_paths)
     try:
         check_env(env, skip_render_check=True)
         obs, _ = env.reset(seed=1)
@@ -66,14 +72,7 @@ def test_k_select_shaping_is_the_potential_difference(
     """reward = r3 + terminal + gamma * Phi(s') - Phi(s), Phi = -w6 * d_box / (1 - gamma)."""
     gamma = 0.9
     w6 = tiny_settings.reward.w6
-    env = KSelectEnv(
-        tiny_settings,
-        pi1_path=control_policy_paths["pi1"],
-        pi2_path=control_policy_paths["pi2"],
-        untrained=True,
-        lidar_preset="tiny",
-        shaping_gamma=gamma,
-    )
+    env = _k_select(tiny_settings, control_policy_paths, shaping_gamma=gamma)
     try:
         env.reset(seed=3)
         phi = env._phi
