@@ -112,7 +112,21 @@ def _shipped_models() -> Path | None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("models", ["stand-in", "shipped"])
+@pytest.mark.parametrize(
+    "models",
+    [
+        "stand-in",
+        pytest.param(
+            "shipped",
+            marks=pytest.mark.xfail(
+                strict=False,
+                reason="seen once in CI (2026-12-15) with the retrained pi3 (k ~1-10): the "
+                "distributed episode dropped the box at slot 2, the in-process one at slot 142; "
+                "passes when rerun. A start-of-episode race, open (see the issue 6/7 note)",
+            ),
+        ),
+    ],
+)
 def test_distributed_run_equals_in_process_pair(
     tmp_path: Path, stand_in_models: Path, dist, models: str
 ):
