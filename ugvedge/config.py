@@ -272,7 +272,7 @@ class EdgeSettings(BaseModel):
     )
     torch_threads: int = 1
     gc_freeze: bool = Field(
-        True,
+        False,
         description="`ugvedge edge`: freeze the startup heap out of the garbage collector once "
         "serving (ugvedge/gc_tuning.py: full collections of it stall every slot)",
     )

@@ -99,10 +99,6 @@ def edge(
         fail(str(exc))
 
     def _ready(server: EdgeServer) -> None:
-        if settings.edge.gc_freeze:
-            from ugvedge.gc_tuning import freeze_startup_heap
-
-            freeze_startup_heap()  # before the ready file: a bench starts measuring after it
         if server.new_admin_token is not None:
             # shown once, to whoever started the edge (not logged; the file keeps it, mode 600)
             typer.echo(f"admin token (new, printed once): {server.new_admin_token}", err=True)
@@ -114,6 +110,10 @@ def edge(
         tmp.write_text(json.dumps(info))
         tmp.replace(ready_file)
 
+    if settings.edge.gc_freeze:  # before serving: a collection stalls the loop for ~0.5 s
+        from ugvedge.gc_tuning import freeze_startup_heap
+
+        freeze_startup_heap()
     try:
         asyncio.run(serve(settings, codecs=codecs, policies=policies, on_started=_ready))
     except (OSError, ValueError) as exc:
