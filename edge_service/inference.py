@@ -25,7 +25,7 @@ from edge_service.metrics import EdgeMetrics
 from edge_service.pairing import SlotJob
 from edge_service.policies import PolicySet
 from ugvedge.config import ChannelSettings, SimSettings
-from ugvedge.observation import control_observation, front_command, k_observation, rear_command
+from ugvedge.observation import front_commands, policy_observations, rear_commands
 
 log = logging.getLogger(__name__)
 
@@ -39,19 +39,29 @@ def infer_batch(
     xf = np.stack([j.x_front for j in jobs])
     xr = np.stack([j.x_rear for j in jobs])
     goals = np.asarray([j.goal for j in jobs], dtype=np.float64)
-    a1, a2 = policies.control(control_observation(xf, xr, goals, sim))
+    gains = np.asarray(
+        [(_gain(j.gains_db[0]), _gain(j.gains_db[1])) for j in jobs], dtype=np.float64
+    )
+    s12, s3 = policy_observations(xf, xr, goals, gains[:, 0], gains[:, 1], sim, channel)
+    a1, a2 = policies.control(s12)
     drl = [i for i, j in enumerate(jobs) if j.strategy.needs_pi3]
     pi3_k: dict[int, tuple[int, int]] = {}
     if drl:
-        gf = np.asarray([_gain(jobs[i].gains_db[0]) for i in drl])
-        gr = np.asarray([_gain(jobs[i].gains_db[1]) for i in drl])
-        ks = policies.k(k_observation(xf[drl], xr[drl], gf, gr, channel))
-        pi3_k = {i: (int(ks[n, 0]), int(ks[n, 1])) for n, i in enumerate(drl)}
-    for i, job in enumerate(jobs):
-        job.commands = {
-            "front": front_command(a1[i], sim, job.slot),
-            "rear": rear_command(a2[i], sim, job.slot),
-        }
+        ks = policies.k(s3 if len(drl) == len(jobs) else s3[drl]).tolist()
+        pi3_k = {i: (k[0], k[1]) for i, k in zip(drl, ks, strict=True)}
+    slots = np.fromiter((j.slot for j in jobs), dtype=np.int64, count=len(jobs))
+    f_lin, f_ang = front_commands(a1, sim, slots)
+    r_lin, r_ang = rear_commands(a2, sim, slots)
+    for i, job, fl, fa, rl, ra in zip(
+        range(len(jobs)),
+        jobs,
+        f_lin.tolist(),
+        f_ang.tolist(),
+        r_lin.tolist(),
+        r_ang.tolist(),
+        strict=True,
+    ):
+        job.commands = {"front": (fl, fa), "rear": (rl, ra)}
         job.next_k = job.strategy.choose(
             pair_id=job.pair.pair_id, slot=job.slot, gains_db=job.gains_db, pi3_k=pi3_k.get(i)
         )

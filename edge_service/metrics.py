@@ -7,12 +7,16 @@ would explode the series count; per-pair figures are in the REST API instead.
 
 from __future__ import annotations
 
+import bisect
 import threading
 from collections import deque
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge
+from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily
+from prometheus_client.registry import Collector
 
 from edge_service.stats import exact_percentile
 
@@ -38,15 +42,94 @@ _K_BUCKETS = (1, 2, 4, 8, 16, 24, 32, 48, 64, 96, 127)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 
 
+class FastCounter:
+    """A counter child for the slot path: a plain int on the event loop thread (its only
+    writer), read by ``SlotPathMetrics`` at scrape time. Why not prometheus_client's: its
+    ``inc`` takes a lock and checks its argument, ~0.4 us, several times per frame."""
+
+    __slots__ = ("value",)
+
+    def __init__(self) -> None:
+        self.value = 0.0
+
+    def inc(self, amount: float = 1.0) -> None:
+        self.value += amount
+
+
+class FastHistogram:
+    """A histogram child for the slot path (same reason as ``FastCounter``): bisect into plain
+    per-bucket counts instead of prometheus_client's locked linear scan."""
+
+    __slots__ = ("bounds", "counts", "sum")
+
+    def __init__(self, bounds: Sequence[float]) -> None:
+        self.bounds = [float(b) for b in bounds]
+        self.counts = [0] * (len(self.bounds) + 1)  # the last one is +Inf
+        self.sum = 0.0
+
+    def observe(self, amount: float) -> None:
+        self.counts[bisect.bisect_left(self.bounds, amount)] += 1
+        self.sum += amount
+
+    def cumulative(self) -> list[tuple[str, float]]:
+        out, acc = [], 0
+        for bound, n in zip([*self.bounds, float("inf")], self.counts, strict=True):
+            acc += n
+            out.append(("+Inf" if bound == float("inf") else repr(bound), float(acc)))
+        return out
+
+
+class SlotPathMetrics(Collector):
+    """Exports the slot path's fast counters and histograms as ordinary Prometheus families
+    (``<name>_total`` counters; ``_bucket``/``_sum``/``_count`` histograms, ``le`` inclusive)."""
+
+    def __init__(self, ns: str) -> None:
+        self.ns = ns
+        self.counters: dict[str, tuple[str, str, dict[str, FastCounter]]] = {}
+        self.histograms: dict[str, tuple[str, str, dict[str, FastHistogram]]] = {}
+
+    def counter(
+        self, name: str, doc: str, label: str, values: Sequence[str]
+    ) -> dict[str, FastCounter]:
+        children = {v: FastCounter() for v in values}
+        self.counters[name] = (doc, label, children)
+        return children
+
+    def histogram(
+        self,
+        name: str,
+        doc: str,
+        bounds: Sequence[float],
+        label: str = "",
+        values: Sequence[str] = ("",),
+    ) -> dict[str, FastHistogram]:
+        children = {v: FastHistogram(bounds) for v in values}
+        self.histograms[name] = (doc, label, children)
+        return children
+
+    def collect(self) -> Iterator[Any]:
+        for name, (doc, label, children) in self.counters.items():
+            fam = CounterMetricFamily(f"{self.ns}_{name}", doc, labels=[label])
+            for v, c in children.items():
+                fam.add_metric([v], c.value)
+            yield fam
+        for name, (doc, label, hchildren) in self.histograms.items():
+            labels = [label] if label else []
+            hfam = HistogramMetricFamily(f"{self.ns}_{name}", doc, labels=labels)
+            for v, h in hchildren.items():
+                hfam.add_metric([v] if label else [], h.cumulative(), sum_value=h.sum)
+            yield hfam
+
+    def describe(self) -> Iterator[Any]:
+        return iter(())  # families are known only when collected; no duplicate-name check
+
+
 class EdgeMetrics:
     """All counters, gauges and histograms the edge exports on /metrics."""
 
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry(auto_describe=True)
         ns = "ugvedge_edge"
-        self.frames_received = Counter(
-            "frames_received", "Uplink frames accepted", ["role"], namespace=ns, registry=r
-        )
         self.frames_rejected = Counter(
             "frames_rejected",
             "Uplink frames refused with a gRPC status",
@@ -66,21 +149,11 @@ class EdgeMetrics:
             namespace=ns,
             registry=r,
         )
-        self.frames_late = Counter(
-            "frames_late",
-            "Slots processed without this role's frame (its last latent reused)",
-            ["role"],
-            namespace=ns,
-            registry=r,
-        )
         self.frames_dropped_late = Counter(
             "frames_dropped_late",
             "Frames arriving after their slot was processed",
             namespace=ns,
             registry=r,
-        )
-        self.downlinks_sent = Counter(
-            "downlinks_sent", "Downlinks written", ["role"], namespace=ns, registry=r
         )
         self.downlinks_undeliverable = Counter(
             "downlinks_undeliverable",
@@ -88,60 +161,55 @@ class EdgeMetrics:
             namespace=ns,
             registry=r,
         )
-        self.slots_processed = Counter(
-            "slots_processed", "Pair slots processed", ["path"], namespace=ns, registry=r
-        )
         self.episodes = Counter(
             "episodes", "Episodes reported", ["outcome"], namespace=ns, registry=r
         )
         self.inference_errors = Counter(
             "inference_errors", "Batches whose inference failed", namespace=ns, registry=r
         )
-        self.slot_latency = Histogram(
-            "slot_latency_seconds",
-            "Both frames of a slot in -> both downlinks written",
-            namespace=ns,
-            registry=r,
-            buckets=_LATENCY_BUCKETS,
-        )
-        self.inference_seconds = Histogram(
-            "inference_seconds",
-            "One batch through pi1, pi2 (and pi3)",
-            namespace=ns,
-            registry=r,
-            buckets=_LATENCY_BUCKETS,
-        )
-        self.batch_size = Histogram(
-            "batch_size",
-            "Slots per inference batch",
-            namespace=ns,
-            registry=r,
-            buckets=_BATCH_BUCKETS,
-        )
-        self.k = Histogram(
-            "k", "k of received frames", ["role"], namespace=ns, registry=r, buckets=_K_BUCKETS
-        )
-        self.t_up = Histogram(
-            "t_up_seconds",
-            "Stamped uplink latency of received frames",
-            ["role"],
-            namespace=ns,
-            registry=r,
-            buckets=_T_UP_BUCKETS,
-        )
         self.sessions = Gauge("sessions", "Live sessions", namespace=ns, registry=r)
         self.streams = Gauge("streams", "Open Control streams", namespace=ns, registry=r)
         self.pairs = Gauge("pairs", "Known pairs", namespace=ns, registry=r)
         self.latency_ring = LatencyRing(200_000)
-        # labelled children resolved once: .labels() costs more than the increment itself
+        # the slot path's metrics (several updates per frame): lock-free, see FastCounter
+        hot = self.slot_path = SlotPathMetrics(ns)
+        r.register(hot)
         roles = ("front", "rear")
-        self.received_by_role = {r: self.frames_received.labels(r) for r in roles}
-        self.late_by_role = {r: self.frames_late.labels(r) for r in roles}
-        self.sent_by_role = {r: self.downlinks_sent.labels(r) for r in roles}
-        self.k_by_role = {r: self.k.labels(r) for r in roles}
-        self.t_up_by_role = {r: self.t_up.labels(r) for r in roles}
-        paths = ("complete", "deadline", "superseded", "lost")
-        self.slots_by_path = {p: self.slots_processed.labels(p) for p in paths}
+        self.received_by_role = hot.counter(
+            "frames_received", "Uplink frames accepted", "role", roles
+        )
+        self.late_by_role = hot.counter(
+            "frames_late",
+            "Slots processed without this role's frame (its last latent reused)",
+            "role",
+            roles,
+        )
+        self.sent_by_role = hot.counter("downlinks_sent", "Downlinks written", "role", roles)
+        self.slots_by_path = hot.counter(
+            "slots_processed",
+            "Pair slots processed",
+            "path",
+            ("complete", "deadline", "superseded", "lost"),
+        )
+        self.slot_latency = hot.histogram(
+            "slot_latency_seconds",
+            "Both frames of a slot in -> both downlinks written",
+            _LATENCY_BUCKETS,
+        )[""]
+        self.inference_seconds = hot.histogram(
+            "inference_seconds", "One batch through pi1, pi2 (and pi3)", _LATENCY_BUCKETS
+        )[""]
+        self.batch_size = hot.histogram("batch_size", "Slots per inference batch", _BATCH_BUCKETS)[
+            ""
+        ]
+        self.k_by_role = hot.histogram("k", "k of received frames", _K_BUCKETS, "role", roles)
+        self.t_up_by_role = hot.histogram(
+            "t_up_seconds",
+            "Stamped uplink latency of received frames",
+            _T_UP_BUCKETS,
+            "role",
+            roles,
+        )
 
 
 class LatencyRing:

@@ -40,17 +40,18 @@ from dataclasses import dataclass, field
 import grpc
 import numpy as np
 
+from edge_service.deadlines import DeadlineQueue
 from edge_service.metrics import EdgeMetrics
 from edge_service.store import EdgeStore
 from edge_service.strategies import KStrategy
 from edge_service.streams import Outbound, StreamChannel
 from ugvedge.config import ROLES
-from ugvedge.v1 import common_pb2, edge_pb2
+from ugvedge.v1 import edge_pb2
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(slots=True)
 class RoleFrame:
     """What the edge keeps of one accepted frame."""
 
@@ -63,7 +64,7 @@ class RoleFrame:
     t_recv: float  # perf_counter
 
 
-@dataclass
+@dataclass(slots=True)
 class SlotJob:
     """One pair slot ready for inference, and its result once inferred."""
 
@@ -109,7 +110,6 @@ class PairState:
     strategy: KStrategy
     channels: dict[str, StreamChannel | None] = field(default_factory=lambda: dict.fromkeys(ROLES))
     pending: dict[int, dict[str, RoleFrame]] = field(default_factory=dict)  # slot -> frames
-    deadlines: dict[int, asyncio.TimerHandle] = field(default_factory=dict)
     last_slot: dict[str, int] = field(default_factory=lambda: dict.fromkeys(ROLES, -1))
     restarted: set[str] = field(default_factory=set)  # roles that reset to slot 0 this episode
     last_latent: dict[str, np.ndarray] = field(default_factory=dict)
@@ -141,6 +141,11 @@ class PairState:
         return min(self.pending) if self.pending else None
 
 
+def _slot_waiting(entry: tuple[PairState, int, dict[str, RoleFrame]]) -> bool:
+    p, slot, frames = entry
+    return p.pending.get(slot) is frames
+
+
 class PairCoordinator:
     """All pairs' slot state; every method runs on the event loop."""
 
@@ -167,6 +172,11 @@ class PairCoordinator:
         self.lost_abort_s = lost_abort_s
         self.on_abort = on_abort
         self.pairs: dict[str, PairState] = {}
+        # (pair, slot, that slot's frames dict): the dict's identity tells a slot number reused
+        # by a later episode from the one the deadline was set for
+        self.deadlines: DeadlineQueue[tuple[PairState, int, dict[str, RoleFrame]]] = DeadlineQueue(
+            slot_deadline_s, is_live=_slot_waiting, on_due=self._on_deadline
+        )
 
     # -- pairs and streams ---------------------------------------------------------------------
     def pair(self, pair_id: str) -> PairState:
@@ -266,9 +276,7 @@ class PairCoordinator:
         frames = p.pending.get(rf.slot)
         if frames is None:
             frames = p.pending[rf.slot] = {}
-            p.deadlines[rf.slot] = asyncio.get_running_loop().call_later(
-                self.slot_deadline_s, self._on_deadline, p, rf.slot
-            )
+            self.deadlines.add((p, rf.slot, frames))
         frames[role] = rf
         self._advance(p)
 
@@ -316,12 +324,11 @@ class PairCoordinator:
         if rf.gain_db is not None:
             p.last_gain_db[role] = rf.gain_db
 
-    def _on_deadline(self, p: PairState, slot: int) -> None:
-        p.deadlines.pop(slot, None)
-        if slot in p.pending:
-            self._process_upto(p, slot, "deadline")
-            self._pop_and_process(p, slot, "deadline")
-            self._advance(p)
+    def _on_deadline(self, entry: tuple[PairState, int, dict[str, RoleFrame]]) -> None:
+        p, slot, _frames = entry
+        self._process_upto(p, slot, "deadline")
+        self._pop_and_process(p, slot, "deadline")
+        self._advance(p)
 
     def _process_upto(self, p: PairState, slot: int, path: str) -> None:
         """Process every pending slot older than ``slot``."""
@@ -330,44 +337,41 @@ class PairCoordinator:
 
     def _pop_and_process(self, p: PairState, slot: int, path: str) -> None:
         frames = p.pending.pop(slot)
-        handle = p.deadlines.pop(slot, None)
-        if handle is not None:
-            handle.cancel()
         self._process(p, slot, frames, path)
 
     def _process(self, p: PairState, slot: int, frames: dict[str, RoleFrame], path: str) -> None:
         """Turn one slot's frames (missing roles: last latent, counted late) into a SlotJob."""
-        p.last_done = max(p.last_done, slot)
-        now = time.perf_counter()
-        latents: dict[str, np.ndarray] = {}
-        t_up: dict[str, float] = {}
-        gains: list[float | None] = []
-        for role in ROLES:
-            rf = frames.get(role)
-            if rf is None:
-                latents[role] = p.last_latent.get(role, self.priors[role])
-                t_up[role] = 0.0
-                gains.append(p.last_gain_db.get(role))
-                self.count(p, role, "late")
-                self.metrics.late_by_role[role].inc()
-                continue
-            latents[role] = rf.latent
-            t_up[role] = rf.t_up_s or 0.0
-            gains.append(rf.gain_db)
-            self._record_frame(p, role, rf)
-        goal = frames["front"].goal if "front" in frames else None
+        if slot > p.last_done:
+            p.last_done = slot
+        ff = frames.get("front")
+        fr = frames.get("rear")
+        if ff is None:
+            xf, tf, gf = self._missing(p, "front")
+        else:
+            xf, tf, gf = ff.latent, ff.t_up_s or 0.0, ff.gain_db
+            self._record_frame(p, "front", ff)
+        if fr is None:
+            xr, tr, gr = self._missing(p, "rear")
+        else:
+            xr, tr, gr = fr.latent, fr.t_up_s or 0.0, fr.gain_db
+            self._record_frame(p, "rear", fr)
+        if path == "complete":
+            assert ff is not None and fr is not None
+            t_ready = ff.t_recv if ff.t_recv > fr.t_recv else fr.t_recv
+        else:
+            t_ready = time.perf_counter()
         job = SlotJob(
             pair=p,
             slot=slot,
-            x_front=latents["front"],
-            x_rear=latents["rear"],
-            goal=goal or p.last_goal or (0.0, 0.0, 0.0),
-            gains_db=(gains[0], gains[1]),
-            t_up_s=t_up,
+            x_front=xf,
+            x_rear=xr,
+            goal=(ff.goal if ff is not None else None) or p.last_goal or (0.0, 0.0, 0.0),
+            gains_db=(gf, gr),
+            t_up_s={"front": tf, "rear": tr},
             present=tuple(r for r in ROLES if r in frames),
             strategy=p.strategy,
             path=path,
-            t_ready=now if path != "complete" else max(f.t_recv for f in frames.values()),
+            t_ready=t_ready,
         )
         p.counts["slots"] += 1
         ep = p.episode
@@ -380,6 +384,12 @@ class PairCoordinator:
             self.finish(job)
             return
         self.dispatch(job)
+
+    def _missing(self, p: PairState, role: str) -> tuple[np.ndarray, float, float | None]:
+        """A role without a frame in the slot: its newest latent, no T_up, its last gain."""
+        self.count(p, role, "late")
+        self.metrics.late_by_role[role].inc()
+        return p.last_latent.get(role, self.priors[role]), 0.0, p.last_gain_db.get(role)
 
     def _record_frame(self, p: PairState, role: str, rf: RoleFrame) -> None:
         ep = p.episode
@@ -398,7 +408,7 @@ class PairCoordinator:
         p = job.pair
         if job.next_k is not None:
             p.next_k = {"front": job.next_k[0], "rear": job.next_k[1]}
-        outs: list[tuple[StreamChannel, edge_pb2.Downlink]] = []
+        outs: list[tuple[str, StreamChannel, edge_pb2.Downlink]] = []
         for role in ROLES:
             ch = p.channels.get(role)
             if ch is None or ch.closed:
@@ -413,17 +423,16 @@ class PairCoordinator:
                     next_k=p.next_k[role],
                 )
             else:
-                lin, ang = job.commands[role]
-                dl = edge_pb2.Downlink(
-                    slot=job.slot,
-                    command=common_pb2.Command(linear_mps=lin, angular_radps=ang),
-                    next_k=p.next_k[role],
-                    t_up_s=job.t_up_s[role],
-                )
-            outs.append((ch, dl))
+                # field by field: half the cost of nested keyword construction (upb)
+                dl = edge_pb2.Downlink()
+                dl.slot = job.slot
+                cmd = dl.command
+                cmd.linear_mps, cmd.angular_radps = job.commands[role]
+                dl.next_k = p.next_k[role]
+                dl.t_up_s = job.t_up_s[role]
+            outs.append((role, ch, dl))
         job._writes_left = len(outs)
-        for ch, dl in outs:
-            role = ch.role or ""
+        for role, ch, dl in outs:
             if not ch.send(Outbound(dl, functools.partial(self._written, job, role))):
                 self._written(job, role, sent=False)
 

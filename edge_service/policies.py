@@ -12,6 +12,7 @@ serves one. It never writes into models/ (callers pass a temporary folder).
 from __future__ import annotations
 
 import logging
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -126,38 +127,110 @@ def deterministic_action(model: Any, obs: torch.Tensor) -> np.ndarray:
     minus its per-call overhead (input re-checks, re-setting eval mode on every module): the
     policy's own deterministic forward, then the same clip to a Box action space. Equality with
     ``predict`` is asserted in the tests. Models are in eval mode since ``load_ppo``."""
-    from stable_baselines3.common.distributions import (
-        CategoricalDistribution,
-        DiagGaussianDistribution,
-        MultiCategoricalDistribution,
-    )
+    return _actor(model).act(obs)
 
-    policy = model.policy
-    dist = policy.action_dist
-    with torch.inference_mode():
-        if isinstance(
-            dist, DiagGaussianDistribution | MultiCategoricalDistribution | CategoricalDistribution
-        ):
-            # the distributions' modes straight from the action head: the Gaussian's mean,
-            # each categorical's argmax logit (what the distribution objects would return)
-            features = policy.extract_features(obs, policy.pi_features_extractor)
-            out = policy.action_net(policy.mlp_extractor.forward_actor(features))
-            if isinstance(dist, DiagGaussianDistribution):
-                actions = out.numpy()
-            elif isinstance(dist, CategoricalDistribution):
-                actions = out.argmax(dim=1).numpy()
+
+class ActorForward:
+    """A model's deterministic action path (features -> actor MLP -> action head -> mode) as
+    direct torch calls, with everything about the model that does not change looked up once.
+
+    Why: for a batch of a dozen slots, ``nn.Module.__call__`` dispatch (hooks, ``__getattr__``)
+    and the per-call type checks cost more than the matrix products (~100 us against ~65 us per
+    policy at B = 16). The functions the modules call are called here in the same order
+    (``F.linear``, ``torch.tanh``/``torch.relu``), so the result is bit-identical (tested).
+    Anything other than a flatten extractor and a Linear/Tanh/ReLU actor MLP runs through the
+    modules unchanged; distributions other than Gaussian/categorical through SB3's ``_predict``.
+    """
+
+    def __init__(self, model: Any) -> None:
+        from stable_baselines3.common.distributions import (
+            CategoricalDistribution,
+            DiagGaussianDistribution,
+            MultiCategoricalDistribution,
+        )
+        from stable_baselines3.common.torch_layers import FlattenExtractor
+
+        policy = self.policy = model.policy
+        dist = policy.action_dist
+        # the distributions' modes straight from the action head: the Gaussian's mean, each
+        # categorical's argmax logit (what the distribution objects would return)
+        self.mode: str | None = None
+        self.bounds: np.ndarray | None = None
+        if isinstance(dist, DiagGaussianDistribution):
+            self.mode = "mean"
+        elif isinstance(dist, CategoricalDistribution):
+            self.mode = "argmax"
+        elif isinstance(dist, MultiCategoricalDistribution):
+            self.mode = "multi_argmax"
+            self.bounds = np.cumsum(dist.action_dims)[:-1]
+            if len(set(dist.action_dims)) == 1:  # equal sizes: one argmax over a reshaped view
+                self.mode = "grid_argmax"
+                self.grid = (len(dist.action_dims), int(dist.action_dims[0]))
+        space = model.action_space
+        self.clip = (space.low, space.high) if isinstance(space, gym.spaces.Box) else None
+        self.ops: list[Any] | None = None
+        fe = policy.pi_features_extractor
+        net = getattr(policy.mlp_extractor, "policy_net", None)
+        if isinstance(fe, FlattenExtractor) and isinstance(net, torch.nn.Sequential):
+            ops: list[Any] = []
+            for layer in net:
+                if type(layer) is torch.nn.Linear:
+                    ops.append((layer.weight, layer.bias))
+                elif type(layer) is torch.nn.Tanh:
+                    ops.append(torch.tanh)
+                elif type(layer) is torch.nn.ReLU:
+                    ops.append(torch.relu)
+                else:
+                    break
             else:
-                logits = out.numpy()
-                bounds = np.cumsum(dist.action_dims)[:-1]
-                actions = np.stack(
-                    [p.argmax(axis=1) for p in np.split(logits, bounds, axis=1)], axis=1
-                )
-        else:  # any other distribution: SB3's own deterministic forward
-            actions = policy._predict(obs, deterministic=True).cpu().numpy()
-    space = model.action_space
-    if isinstance(space, gym.spaces.Box):
-        actions = np.clip(actions, space.low, space.high)
-    return actions
+                self.ops = ops
+        head = policy.action_net
+        self.head: Any = (head.weight, head.bias) if type(head) is torch.nn.Linear else head
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        """The action head's output (call under ``torch.inference_mode``)."""
+        if self.ops is None or obs.dim() != 2 or obs.dtype != torch.float32:
+            p = self.policy
+            features = p.extract_features(obs, p.pi_features_extractor)
+            return p.action_net(p.mlp_extractor.forward_actor(features))
+        h = obs
+        for op in self.ops:
+            h = torch.nn.functional.linear(h, *op) if isinstance(op, tuple) else op(h)
+        if isinstance(self.head, tuple):
+            return torch.nn.functional.linear(h, *self.head)
+        return self.head(h)
+
+    def act(self, obs: torch.Tensor) -> np.ndarray:
+        with torch.inference_mode():
+            if self.mode is None:
+                actions = self.policy._predict(obs, deterministic=True).cpu().numpy()
+            else:
+                out = self(obs)
+                if self.mode == "mean":
+                    actions = out.numpy()
+                elif self.mode == "argmax":
+                    actions = out.argmax(dim=1).numpy()
+                elif self.mode == "grid_argmax":  # first maximum on ties, as numpy's argmax
+                    actions = out.reshape(out.shape[0], *self.grid).argmax(dim=2).numpy()
+                else:
+                    logits = out.numpy()
+                    assert self.bounds is not None
+                    actions = np.stack(
+                        [p.argmax(axis=1) for p in np.split(logits, self.bounds, axis=1)], axis=1
+                    )
+        if self.clip is not None:
+            actions = np.clip(actions, *self.clip)
+        return actions
+
+
+_ACTORS: weakref.WeakKeyDictionary[Any, ActorForward] = weakref.WeakKeyDictionary()
+
+
+def _actor(model: Any) -> ActorForward:
+    fwd = _ACTORS.get(model)
+    if fwd is None:
+        fwd = _ACTORS[model] = ActorForward(model)
+    return fwd
 
 
 def make_untrained_policy(

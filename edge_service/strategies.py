@@ -51,8 +51,11 @@ class DrlStrategy:
     def choose(self, *, pair_id: str, slot: int, gains_db: Gains, pi3_k: Ks | None) -> Ks:
         if pi3_k is None:
             raise RuntimeError("drl strategy needs pi3's output")
-        kf, kr = (min(max(int(k), self.k_min), self.k_max) for k in pi3_k)
-        return kf, kr
+        lo, hi = self.k_min, self.k_max
+        kf, kr = int(pi3_k[0]), int(pi3_k[1])
+        return (lo if kf < lo else hi if kf > hi else kf), (
+            lo if kr < lo else hi if kr > hi else kr
+        )
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from ugvedge.v1 import edge_pb2
 _ids = itertools.count(1)
 
 
-@dataclass
+@dataclass(slots=True)
 class Outbound:
     """One downlink and who to tell once it is written (slot latency)."""
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+import ugvedge  # noqa: F401 - gRPC runtime settings before a test module loads grpc
+
 
 @dataclass(frozen=True)
 class TlsFiles:

@@ -137,8 +137,12 @@ class LsaCodec(_CodecBase):
     def decode(self, z: np.ndarray, k: int) -> np.ndarray:
         """(k,) or (B, k) coefficients -> (d,) or (B, d) reconstructed latents, float32."""
         k = self._check_k(k)
-        a = self._check_z(z, k)
-        return np.asarray(self.mean + a @ self.basis[:, :k].T, dtype=_F32)
+        return self.decode_checked(self._check_z(z, k), k)
+
+    def decode_checked(self, z: np.ndarray, k: int) -> np.ndarray:
+        """``decode`` of a (k,) or (B, k) float32 ``z`` already checked against k (the edge's
+        frame path, which checked k and the payload itself): the same arithmetic, no checks."""
+        return np.asarray(self.mean + z @ self.basis[:, :k].T, dtype=_F32)
 
     def explained_variance_ratio(self) -> np.ndarray:
         """Cumulative fraction of corpus variance kept by the first k directions, k = 1..d."""
@@ -196,9 +200,12 @@ class PrefixCodec(_CodecBase):
 
     def decode(self, z: np.ndarray, k: int) -> np.ndarray:
         k = self._check_k(k)
-        a = self._check_z(z, k)
-        out = np.broadcast_to(self.mean, (*a.shape[:-1], self.latent_dim)).copy()
-        out[..., :k] = a
+        return self.decode_checked(self._check_z(z, k), k)
+
+    def decode_checked(self, z: np.ndarray, k: int) -> np.ndarray:
+        """``decode`` without the checks (see ``LsaCodec.decode_checked``)."""
+        out = np.broadcast_to(self.mean, (*z.shape[:-1], self.latent_dim)).copy()
+        out[..., :k] = z
         return out
 
     def explained_variance_ratio(self) -> np.ndarray:

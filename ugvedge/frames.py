@@ -198,12 +198,13 @@ def decode_frame_latent(
 ) -> np.ndarray:
     """Check a frame and decompress it to the (latent_dim,) float32 x~."""
     check_frame_codec(frame, codec)
-    z = frame_latent_z(frame, k_min, k_max)
-    if int(frame.k) > codec.latent_dim:
+    z = frame_latent_z(frame, k_min, k_max)  # (k,) float32, finite
+    k = z.shape[0]
+    if k > codec.latent_dim:
         raise FrameError(
-            "INVALID_ARGUMENT", f"k={frame.k} exceeds the codec's latent_dim {codec.latent_dim}"
+            "INVALID_ARGUMENT", f"k={k} exceeds the codec's latent_dim {codec.latent_dim}"
         )
-    return codec.decode(z, int(frame.k))
+    return codec.decode_checked(z, k)
 
 
 def frame_goal(frame: edge_pb2.UplinkFrame) -> tuple[float, float, float] | None:

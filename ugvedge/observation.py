@@ -102,10 +102,7 @@ def control_observation(
 ) -> np.ndarray:
     """s1 = s2 = [x~f, x~r, normalized goal]: (259,) float32, or (B, 259) for batched inputs."""
     lat, single = _latents(x_front, x_rear)
-    g = np.atleast_2d(normalize_goal(goal, sim))
-    if g.shape[0] != lat.shape[0]:
-        raise ValueError(f"goal batch {g.shape[0]} does not match latent batch {lat.shape[0]}")
-    obs = np.concatenate([lat, g], axis=1)
+    obs = _control_from(lat, goal, sim)
     return obs[0] if single else obs
 
 
@@ -118,14 +115,47 @@ def k_observation(
 ) -> np.ndarray:
     """s3 = [x~f, x~r, normalized g^f, normalized g^r]: (258,) float32, or (B, 258) batched."""
     lat, single = _latents(x_front, x_rear)
+    obs = _k_from(lat, gain_db_front, gain_db_rear, channel)
+    return obs[0] if single else obs
+
+
+def policy_observations(
+    x_front: np.ndarray,
+    x_rear: np.ndarray,
+    goal: np.ndarray,
+    gain_db_front: np.ndarray,
+    gain_db_rear: np.ndarray,
+    sim: SimSettings | None = None,
+    channel: ChannelSettings | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(s1 = s2, s3) of a (B, d) batch, the latents checked and clipped once for both (the
+    edge's batches); equal to ``control_observation`` and ``k_observation``."""
+    lat, _ = _latents(x_front, x_rear)
+    return _control_from(lat, goal, sim), _k_from(lat, gain_db_front, gain_db_rear, channel)
+
+
+def _control_from(
+    lat: np.ndarray, goal: Sequence[float] | np.ndarray, sim: SimSettings | None
+) -> np.ndarray:
+    g = np.atleast_2d(normalize_goal(goal, sim))
+    if g.shape[0] != lat.shape[0]:
+        raise ValueError(f"goal batch {g.shape[0]} does not match latent batch {lat.shape[0]}")
+    return np.concatenate([lat, g], axis=1)
+
+
+def _k_from(
+    lat: np.ndarray,
+    gain_db_front: float | np.ndarray,
+    gain_db_rear: float | np.ndarray,
+    channel: ChannelSettings | None,
+) -> np.ndarray:
     gf = normalize_gain_db(gain_db_front, channel).reshape(-1, 1)
     gr = normalize_gain_db(gain_db_rear, channel).reshape(-1, 1)
     if not gf.shape[0] == gr.shape[0] == lat.shape[0]:
         raise ValueError(
             f"gain batches ({gf.shape[0]}, {gr.shape[0]}) do not match latent batch {lat.shape[0]}"
         )
-    obs = np.concatenate([lat, gf, gr], axis=1)
-    return obs[0] if single else obs
+    return np.concatenate([lat, gf, gr], axis=1)
 
 
 def observation_bounds(kind: str, latent_dim: int = LATENT_DIM) -> tuple[np.ndarray, np.ndarray]:
@@ -143,6 +173,14 @@ def _actions01(action01: float | Sequence[float] | np.ndarray, n: int) -> np.nda
     a = np.asarray(action01, dtype=np.float64).reshape(-1)
     if a.shape != (n,):
         raise ValueError(f"expected {n} normalized action value(s), got shape {a.shape}")
+    return _batch_actions01(a.reshape(1, n), n)[0]
+
+
+def _batch_actions01(actions01: np.ndarray, n: int) -> np.ndarray:
+    """(B, n) normalized actions, float64, clipped to [0, 1]; NaN refused."""
+    a = np.asarray(actions01, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != n:
+        raise ValueError(f"expected (B, {n}) normalized actions, got shape {a.shape}")
     if np.isnan(a).any():
         raise ValueError("action must not be NaN")
     return np.clip(a, 0.0, 1.0)
@@ -156,20 +194,47 @@ def front_speed_mps(slot: int | None, sim: SimSettings) -> float:
     the clamp by ~8 cm before the rear moves (the box falls in 14-20% of episodes at k = 127);
     ramping over ``sim.front_ramp_slots`` keeps that gap to millimetres. ``slot=None``: cruise.
     """
-    n = int(sim.front_ramp_slots)
-    if slot is None or n <= 0:
+    if slot is None:
         return float(sim.v_front_mps)
-    if slot < 0:
-        raise ValueError(f"slot must be >= 0, got {slot}")
-    return float(sim.v_front_mps) * min(1.0, (int(slot) + 1) / n)
+    return float(front_speeds_mps(np.asarray([slot]), sim)[0])
+
+
+def front_speeds_mps(slots: np.ndarray, sim: SimSettings) -> np.ndarray:
+    """``front_speed_mps`` of each slot in ``slots`` (B,), float64."""
+    s = np.asarray(slots, dtype=np.int64).reshape(-1)
+    n = int(sim.front_ramp_slots)
+    if n <= 0:
+        return np.full(s.shape, float(sim.v_front_mps))
+    if s.size and int(s.min()) < 0:
+        raise ValueError(f"slot must be >= 0, got {int(s.min())}")
+    return float(sim.v_front_mps) * np.minimum(1.0, (s + 1) / n)
+
+
+def _speeds(slots: np.ndarray | None, b: int, sim: SimSettings) -> np.ndarray:
+    if slots is None:
+        return np.full(b, float(sim.v_front_mps))
+    v = front_speeds_mps(slots, sim)
+    if v.shape != (b,):
+        raise ValueError(f"expected {b} slots, got shape {v.shape}")
+    return v
 
 
 def front_command(
     action01: float | Sequence[float] | np.ndarray, sim: SimSettings, slot: int | None = None
 ) -> tuple[float, float]:
     """pi1's action in [0, 1] -> (linear = front_speed_mps(slot), angular in [-w_max, w_max])."""
-    (a,) = _actions01(action01, 1)
-    return front_speed_mps(slot, sim), float((2.0 * a - 1.0) * sim.w_max_radps)
+    a = _actions01(action01, 1)
+    lin, ang = front_commands(a.reshape(1, 1), sim, None if slot is None else np.asarray([slot]))
+    return float(lin[0]), float(ang[0])
+
+
+def front_commands(
+    actions01: np.ndarray, sim: SimSettings, slots: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``front_command`` for a batch: (B, 1) or (B,) actions and (B,) slots -> (linear, angular)
+    arrays (B,). The edge calls this once per inference batch."""
+    a = _batch_actions01(np.asarray(actions01, dtype=np.float64).reshape(-1, 1), 1)[:, 0]
+    return _speeds(slots, a.shape[0], sim), (2.0 * a - 1.0) * sim.w_max_radps
 
 
 def rear_command(
@@ -183,10 +248,18 @@ def rear_command(
     exactly, while a single LiDAR scan cannot show it (during the soft start it changes every
     slot); pi2 learns what the scan can show, the spacing and clamp corrections.
     """
-    a_ang, a_lin = _actions01(action01, 2)
-    lin = front_speed_mps(slot, sim) + (2.0 * a_lin - 1.0) * sim.rear_dv_max_mps
-    lin = min(max(lin, 0.0), sim.v_max_mps)
-    return float(lin), float((2.0 * a_ang - 1.0) * sim.w_max_radps)
+    a = _actions01(action01, 2)
+    lin, ang = rear_commands(a.reshape(1, 2), sim, None if slot is None else np.asarray([slot]))
+    return float(lin[0]), float(ang[0])
+
+
+def rear_commands(
+    actions01: np.ndarray, sim: SimSettings, slots: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``rear_command`` for a batch: (B, 2) actions and (B,) slots -> (linear, angular) (B,)."""
+    a = _batch_actions01(actions01, 2)
+    lin = _speeds(slots, a.shape[0], sim) + (2.0 * a[:, 1] - 1.0) * sim.rear_dv_max_mps
+    return np.clip(lin, 0.0, sim.v_max_mps), (2.0 * a[:, 0] - 1.0) * sim.w_max_radps
 
 
 def rear_action01(

@@ -6,3 +6,5 @@
 - ``metrics``: its Prometheus metrics; ``server``: the process; ``sink``: a recording upstream
   for the benchmark and tests.
 """
+
+import ugvedge  # noqa: F401 - gRPC runtime settings before grpc loads (grpc_runtime.py)

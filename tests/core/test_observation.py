@@ -142,3 +142,19 @@ def test_front_soft_start_ramps_to_cruise() -> None:
     assert front_speed_mps(0, SIM.model_copy(update={"front_ramp_slots": 0})) == SIM.v_front_mps
     with pytest.raises(ValueError, match="slot"):
         front_speed_mps(-1, SIM)
+
+
+def test_batch_commands_equal_the_per_slot_ones() -> None:
+    from ugvedge.observation import front_commands, rear_commands
+
+    rng = np.random.default_rng(3)
+    a1 = rng.uniform(-0.2, 1.2, 40)
+    a2 = rng.uniform(-0.2, 1.2, (40, 2))
+    slots = rng.integers(0, 3 * SIM.front_ramp_slots, 40)
+    f_lin, f_ang = front_commands(a1, SIM, slots)
+    r_lin, r_ang = rear_commands(a2, SIM, slots)
+    for i in range(40):
+        assert (f_lin[i], f_ang[i]) == front_command(a1[i], SIM, int(slots[i]))
+        assert (r_lin[i], r_ang[i]) == rear_command(a2[i], SIM, int(slots[i]))
+    with pytest.raises(ValueError):
+        rear_commands(np.array([[np.nan, 0.5]]), SIM, np.array([0]))

@@ -83,7 +83,7 @@ def test_complete_overtaken_superseded_and_late(tmp_path) -> None:
     ]
     assert p.counts["late"] == 2 and p.counts["dropped_late"] == 1 and p.counts["slots"] == 6
     assert round(float(p.last_latent["rear"][0]), 4) == 1.0
-    assert not p.pending and not p.deadlines
+    assert not p.pending and c.deadlines.live() == 0
     c.store.close()
 
 
@@ -97,15 +97,15 @@ def test_deadline_uses_prior_then_last_latent(tmp_path) -> None:
         c.submit(p, "front", rf(1, 0.3), restart=False)
         c.submit(p, "front", rf(2, 0.4), restart=False)  # rear silent: its slot-1 latent
         await asyncio.sleep(0.15)
-        return p, jobs
+        return c, p, jobs
 
-    p, jobs = run(go())
+    c, p, jobs = run(go())
     assert summary(jobs) == [
         (0, "deadline", ("front",), 0.1, -2.0),
         (1, "complete", ("front", "rear"), 0.3, 0.2),
         (2, "deadline", ("front",), 0.4, 0.2),
     ]
-    assert p.counts["late"] == 2 and not p.deadlines and not p.pending
+    assert p.counts["late"] == 2 and c.deadlines.live() == 0 and not p.pending
 
 
 def test_restart_and_end_episode(tmp_path) -> None:

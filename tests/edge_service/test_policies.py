@@ -10,6 +10,7 @@ import torch
 
 from edge_service.policies import (
     POLICY_NAMES,
+    ActorForward,
     PolicyError,
     PolicySet,
     deterministic_action,
@@ -32,6 +33,38 @@ def test_fast_forward_equals_sb3_predict(models_dir) -> None:
         want, _ = model.predict(obs, deterministic=True)
         got = deterministic_action(model, torch.from_numpy(obs))
         assert np.array_equal(want, got), name
+
+
+def _shipped_models_dir():
+    from pathlib import Path
+
+    d = Path(__file__).resolve().parents[2] / "models"
+    return d if (d / "manifest.json").exists() else None
+
+
+@pytest.mark.parametrize("which", ["stand-in", "shipped"])
+def test_actor_forward_is_bit_identical_to_the_modules(models_dir, which) -> None:
+    mdir = models_dir if which == "stand-in" else _shipped_models_dir()
+    if mdir is None:
+        pytest.skip("no shipped models in this checkout")
+    store = ArtifactStore(mdir)
+    rng = np.random.default_rng(1)
+    for name in POLICY_NAMES:
+        model = load_ppo(name, store.path(name))
+        fwd = ActorForward(model)
+        assert fwd.ops is not None, f"{name}: the direct path is not used"
+        obs_space = POLICY_SPACES[name][0]()
+        for batch in (1, 7, 64):
+            obs = torch.from_numpy(
+                rng.uniform(obs_space.low, obs_space.high, (batch, *obs_space.shape)).astype(
+                    np.float32
+                )
+            )
+            p = model.policy
+            with torch.inference_mode():
+                want = p.action_net(p.mlp_extractor.forward_actor(p.extract_features(obs)))
+                got = fwd(obs)
+            assert torch.equal(want, got), (name, batch)
 
 
 def test_policy_set_batches_and_maps_k(models_dir) -> None:

@@ -1,0 +1,38 @@
+"""gRPC core settings that must be in place before ``grpc`` is imported, for every process.
+
+Why: grpcio 1.85 does socket I/O on its EventEngine threads by default; a message then crosses
+three threads (EventEngine reader -> completion-queue poller -> asyncio loop), each hop a futex
+wake-up and a context switch. On a 2-core edge that overhead is most of the server's CPU: a
+bare grpc.aio server answering 4,000 frames/s spent ~0.9 core with the EventEngine I/O and ~0.65
+core without it, and its client-side p99 fell from 67 ms to 8 ms (docs/EDGE.md, "gRPC I/O
+model"). Turning the EventEngine endpoint experiments off makes the polling thread do the
+socket I/O itself (gRPC's long-standing epoll path).
+
+``GRPC_EXPERIMENTS`` is read once, when gRPC loads, so this runs from ``ugvedge/__init__`` and
+every top-level package imports ``ugvedge`` first. A ``GRPC_EXPERIMENTS`` already set in the
+environment wins (``GRPC_EXPERIMENTS=`` keeps gRPC's own defaults).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+GRPC_EXPERIMENTS = (
+    "-event_engine_listener,-event_engine_client,-event_engine_for_all_other_endpoints"
+)
+
+
+def configure_grpc_runtime() -> bool:
+    """Set ``GRPC_EXPERIMENTS`` unless the user did; False if gRPC was loaded already (too late
+    for this process: its gRPC keeps the defaults, children spawned later still get it)."""
+    os.environ.setdefault("GRPC_EXPERIMENTS", GRPC_EXPERIMENTS)
+    return "grpc" not in sys.modules
+
+
+def grpc_runtime_applied() -> bool:
+    """Whether this process's gRPC loaded with this module's experiments setting."""
+    return _applied_at_import and os.environ.get("GRPC_EXPERIMENTS") == GRPC_EXPERIMENTS
+
+
+_applied_at_import = configure_grpc_runtime()
