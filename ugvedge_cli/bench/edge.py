@@ -289,7 +289,7 @@ def bench_edge(
             max=19,
             help="niceness of the load-generator processes (they share the edge's cores)",
         ),
-    ] = 10,
+    ] = 19,
     edge_set: Annotated[
         list[str] | None,
         typer.Option(
