@@ -20,15 +20,10 @@ import grpc
 
 from edge_service.service import EdgeService, Rejected
 from edge_service.streams import CLOSE, Abort, Outbound, StreamChannel
-from ugvedge.lenient_rpc import Undecodable, add_edge_offload
+from ugvedge.lenient_rpc import Undecodable
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 
 log = logging.getLogger(__name__)
-
-
-def add_to_server(servicer: EdgeOffloadServicer, server: grpc.aio.Server) -> None:
-    """Register the servicer with the lenient request deserializers (ugvedge/lenient_rpc.py)."""
-    add_edge_offload(servicer, server)
 
 
 class EdgeOffloadServicer(edge_pb2_grpc.EdgeOffloadServicer):

@@ -26,13 +26,14 @@ from grpc_reflection.v1alpha import reflection
 
 from edge_service.admin import create_admin_app
 from edge_service.admin_token import resolve_admin_token
-from edge_service.grpc_api import EdgeOffloadServicer, add_to_server
+from edge_service.grpc_api import EdgeOffloadServicer
 from edge_service.metrics import EdgeMetrics
 from edge_service.policies import PolicySet
 from edge_service.service import EdgeService
 from edge_service.store import EdgeStore
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import Settings
+from ugvedge.lenient_rpc import add_edge_offload
 from ugvedge.tls import add_port
 from ugvedge.v1 import edge_pb2
 
@@ -133,7 +134,7 @@ class EdgeServer:
             s, codecs=self.codecs, policies=self.policies, store=store, metrics=EdgeMetrics()
         )
         await self.service.start()
-        add_to_server(EdgeOffloadServicer(self.service), server)
+        add_edge_offload(EdgeOffloadServicer(self.service), server)  # lenient deserializers
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         reflection.enable_server_reflection(

@@ -2,11 +2,11 @@
 
 Why: grpcio 1.85 does socket I/O on its EventEngine threads by default; a message then crosses
 three threads (EventEngine reader -> completion-queue poller -> asyncio loop), each hop a futex
-wake-up and a context switch. On a 2-core edge that overhead is most of the server's CPU: a
-bare grpc.aio server answering 4,000 frames/s spent ~0.9 core with the EventEngine I/O and ~0.65
-core without it, and its client-side p99 fell from 67 ms to 8 ms (docs/EDGE.md, "gRPC I/O
-model"). Turning the EventEngine endpoint experiments off makes the polling thread do the
-socket I/O itself (gRPC's long-standing epoll path).
+wake-up and a context switch. On the 2-core edge machine, a bare grpc.aio server answering
+4,000 frames/s (``scripts/grpc_echo_floor.py``) used ~0.8 core with the EventEngine I/O and
+~0.6 core without it, and its clients' round-trip p99 fell from 50 ms to 10 ms. Turning the
+EventEngine endpoint experiments off makes the polling thread do the socket I/O itself (gRPC's
+long-standing epoll path).
 
 ``GRPC_EXPERIMENTS`` is read once, when gRPC loads, so this runs from ``ugvedge/__init__`` and
 every top-level package imports ``ugvedge`` first. A ``GRPC_EXPERIMENTS`` already set in the
