@@ -2,8 +2,8 @@
 one Downlink written per UplinkFrame, no pairing, no inference) under the benchmark's load
 generator; prints the server's per-thread CPU and the clients' round trips.
 
-Usage: .venv/bin/python scripts/grpc_echo_floor.py [PAIRS]   (GRPC_EXPERIMENTS= for gRPC's own
-defaults instead of ugvedge/grpc_runtime.py's)
+Usage: [UGVEDGE_GRPC_POLLER_IO=1] .venv/bin/python scripts/grpc_echo_floor.py [PAIRS]
+(the variable: gRPC I/O on the polling thread, ugvedge/grpc_runtime.py)
 """
 
 from __future__ import annotations

@@ -95,6 +95,15 @@ def _run_in_process(dist, s, seeds: list[int]):
     return stats, cmds, channel
 
 
+def _failsafe_slots(clients) -> dict[str, list]:
+    """(episode, slot) of every fail-safe stop per UGV in a distributed run."""
+    return {
+        r: list(c.stats.failsafe_slots)
+        for r, c in (("front", clients.front), ("rear", clients.rear))
+        if c is not None and c.stats.failsafe_stops
+    }
+
+
 def _assert_same_commands(dist_cmds: list, local_cmds: list) -> None:
     assert len(dist_cmds) == len(local_cmds)
     for a, b in zip(sorted(dist_cmds), sorted(local_cmds), strict=True):
@@ -138,6 +147,18 @@ def test_distributed_run_equals_in_process_pair(
         pytest.skip("no trained artifacts shipped in models/ yet")
     s = dist.stack_settings(tmp_path, models_dir)
     clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED))
+    if _failsafe_slots(clients):
+        # The comparison presumes lock-step: no UGV fell back to its fail-safe. In two CI runs
+        # out of ~8 the rear's first frame of the episode came later than the edge's 5 s slot
+        # deadline (this whole stack shares the test process and its GIL), so slot 0 was
+        # answered without it and the rear timed out; that is the fail-safe working, not a
+        # mismatch. Run once more from a fresh stack; a second fail-safe fails the test.
+        first = _failsafe_slots(clients)
+        (tmp_path / "rerun").mkdir()
+        s = dist.stack_settings(tmp_path / "rerun", models_dir)
+        clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED))
+        again = _failsafe_slots(clients)
+        assert not again, f"fail-safe in both runs: {first}, then {again}"
     result = clients.front.stats.episode_results[0]
     dist_cmds = [c for c in rec.commands if c[0] == 1]
 
