@@ -11,12 +11,14 @@ as new ones arrive, and a single timer waits for the oldest live one.
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 # asyncio runs a timer up to its clock resolution early; an entry that close to due is due
 _EARLY_S = time.get_clock_info("monotonic").resolution + 1e-6
@@ -63,7 +65,10 @@ class DeadlineQueue(Generic[T]):
             if due > loop.time() + _EARLY_S:
                 break
             q.popleft()
-            self._on_due(item)
+            try:
+                self._on_due(item)
+            except Exception:  # one slot's failure must not stop every later deadline
+                log.exception("slot deadline handler failed")
         if q and self._timer is None:
             self._timer = loop.call_at(q[0][0], self._fire)
 
