@@ -22,19 +22,18 @@ def main(path: str, top: int = 25) -> None:
     if threads:
         print("samples per thread:", dict(threads.most_common()))
     for stack, _, n in lines:
-        if True:
-            if not stack:
+        if not stack:
+            continue
+        frames = stack.split(";")
+        if threads:
+            if "MainThread" not in frames[0]:
                 continue
-            frames = stack.split(";")
-            if threads:
-                if "MainThread" not in frames[0]:
-                    continue
-                frames = frames[1:]
-            count = int(n)
-            total += count
-            self_n[frames[-1]] += count
-            for fr in set(frames):
-                incl[fr] += count
+            frames = frames[1:]
+        count = int(n)
+        total += count
+        self_n[frames[-1]] += count
+        for fr in set(frames):
+            incl[fr] += count
     print(f"samples {total}" + (" (MainThread)" if threads else ""))
     print("--- self %")
     for fr, n in self_n.most_common(top):

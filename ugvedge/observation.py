@@ -169,11 +169,12 @@ def observation_bounds(kind: str, latent_dim: int = LATENT_DIM) -> tuple[np.ndar
     return low.astype(np.float32), np.ones_like(low, dtype=np.float32)
 
 
-def _actions01(action01: float | Sequence[float] | np.ndarray, n: int) -> np.ndarray:
+def _one_action(action01: float | Sequence[float] | np.ndarray, n: int) -> np.ndarray:
+    """One slot's n action values as a (1, n) batch (NaN and clipping: ``_batch_actions01``)."""
     a = np.asarray(action01, dtype=np.float64).reshape(-1)
     if a.shape != (n,):
         raise ValueError(f"expected {n} normalized action value(s), got shape {a.shape}")
-    return _batch_actions01(a.reshape(1, n), n)[0]
+    return a.reshape(1, n)
 
 
 def _batch_actions01(actions01: np.ndarray, n: int) -> np.ndarray:
@@ -223,8 +224,8 @@ def front_command(
     action01: float | Sequence[float] | np.ndarray, sim: SimSettings, slot: int | None = None
 ) -> tuple[float, float]:
     """pi1's action in [0, 1] -> (linear = front_speed_mps(slot), angular in [-w_max, w_max])."""
-    a = _actions01(action01, 1)
-    lin, ang = front_commands(a.reshape(1, 1), sim, None if slot is None else np.asarray([slot]))
+    a = _one_action(action01, 1)
+    lin, ang = front_commands(a, sim, None if slot is None else np.asarray([slot]))
     return float(lin[0]), float(ang[0])
 
 
@@ -248,8 +249,8 @@ def rear_command(
     exactly, while a single LiDAR scan cannot show it (during the soft start it changes every
     slot); pi2 learns what the scan can show, the spacing and clamp corrections.
     """
-    a = _actions01(action01, 2)
-    lin, ang = rear_commands(a.reshape(1, 2), sim, None if slot is None else np.asarray([slot]))
+    a = _one_action(action01, 2)
+    lin, ang = rear_commands(a, sim, None if slot is None else np.asarray([slot]))
     return float(lin[0]), float(ang[0])
 
 
