@@ -161,6 +161,13 @@ class EdgeMetrics:
             namespace=ns,
             registry=r,
         )
+        self.downlinks_resent = Counter(
+            "downlinks_resent",
+            "Downlinks of a processed slot sent again to a stream that attached after it, "
+            "answering that stream's late frame",
+            namespace=ns,
+            registry=r,
+        )
         self.episodes = Counter(
             "episodes", "Episodes reported", ["outcome"], namespace=ns, registry=r
         )

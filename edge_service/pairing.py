@@ -14,6 +14,8 @@ mean before any frame) and counts a *late* frame for it. A frame for a slot alre
 is *dropped late* (counted; its latent still becomes the role's newest). Both roles get a
 downlink for every processed slot, so a UGV whose frame was late still gets a command in
 lock-step; a client therefore takes the downlink with the newest slot >= its own as its answer.
+A stream that had not attached when that downlink was made (streams attach with their first
+frame) gets the role's newest downlink when its dropped-late frame comes, instead of nothing.
 
 A role whose Control stream is gone (the UGV died, or its link did; not a stream the edge ended
 itself for a refused frame, whose UGV reopens at once) is *lost* until its UGV attaches a new
@@ -134,6 +136,7 @@ class PairState:
     abort_timers: dict[str, asyncio.TimerHandle] = field(default_factory=dict)
     aborted_episode_id: int | None = None  # this episode was stored as aborted (no restart since)
     aborting: bool = False
+    last_downlink: dict[str, edge_pb2.Downlink] = field(default_factory=dict)  # this episode's
 
     @property
     def pending_slot(self) -> int | None:
@@ -272,6 +275,7 @@ class PairCoordinator:
         if rf.slot <= p.last_done:
             self.count(p, role, "dropped_late")
             self.metrics.frames_dropped_late.inc()
+            self._answer_dropped(p, role, rf.slot)
             return
         frames = p.pending.get(rf.slot)
         if frames is None:
@@ -279,6 +283,20 @@ class PairCoordinator:
             self.deadlines.add((p, rf.slot, frames))
         frames[role] = rf
         self._advance(p)
+
+    def _answer_dropped(self, p: PairState, role: str, slot: int) -> None:
+        """A dropped-late frame on a stream that never got a downlink answering it (the slot
+        was processed before this stream attached) gets the role's newest downlink now: the UGV
+        would otherwise wait for the next processed slot, which in lock-step may come only after
+        its own downlink deadline (fail-safe)."""
+        ch = p.channels.get(role)
+        dl = p.last_downlink.get(role)
+        if ch is None or dl is None or dl.slot < slot:
+            return
+        if ch.last_answered_slot is not None and ch.last_answered_slot >= slot:
+            return  # the usual late frame: its stream already has the slot's downlink
+        if ch.send(Outbound(dl)):
+            self.metrics.downlinks_resent.inc()
 
     def _advance(self, p: PairState) -> None:
         """Process pending slots, oldest first, while the oldest can be answered now."""
@@ -313,6 +331,7 @@ class PairCoordinator:
     def end_episode(self, p: PairState) -> None:
         """Process what is pending and start slot numbering afresh (ReportEpisode)."""
         self.flush(p)
+        p.last_downlink.clear()
         p.last_done = -1
         p.last_slot = dict.fromkeys(ROLES, -1)
         p.restarted = set()
@@ -410,10 +429,6 @@ class PairCoordinator:
             p.next_k = {"front": job.next_k[0], "rear": job.next_k[1]}
         outs: list[tuple[str, StreamChannel, edge_pb2.Downlink]] = []
         for role in ROLES:
-            ch = p.channels.get(role)
-            if ch is None or ch.closed:
-                self.metrics.downlinks_undeliverable.inc()
-                continue
             if job.error is not None:
                 dl = edge_pb2.Downlink(
                     slot=job.slot,
@@ -430,6 +445,11 @@ class PairCoordinator:
                 cmd.linear_mps, cmd.angular_radps = job.commands[role]
                 dl.next_k = p.next_k[role]
                 dl.t_up_s = job.t_up_s[role]
+            p.last_downlink[role] = dl
+            ch = p.channels.get(role)
+            if ch is None or ch.closed:
+                self.metrics.downlinks_undeliverable.inc()
+                continue
             outs.append((role, ch, dl))
         job._writes_left = len(outs)
         for role, ch, dl in outs:

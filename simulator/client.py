@@ -117,10 +117,17 @@ class WorldClient:
         return WorldState.from_proto(await self._stub.Drive(req, timeout=self.timeout_s))
 
     async def status(
-        self, wait_for_slot: int | None = None, timeout_s: float | None = None
+        self,
+        wait_for_slot: int | None = None,
+        timeout_s: float | None = None,
+        *,
+        episode: int | None = None,
     ) -> WorldState:
-        """Current state; with ``wait_for_slot``, block until that slot began (or episode end)."""
+        """Current state; with ``wait_for_slot``, block until that slot began (or episode end,
+        or an episode other than ``episode`` — default: the world's current one — is running)."""
         req = world_pb2.StatusRequest(wait_for_slot=wait_for_slot or 0, timeout_s=timeout_s or 0.0)
+        if episode is not None:
+            req.episode = episode
         if self.timeout_s is None or (wait_for_slot and not timeout_s):
             rpc_timeout = None  # the server caps an open-ended wait (world_status_max_wait_s)
         else:

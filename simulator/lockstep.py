@@ -285,18 +285,28 @@ class LockStepWorld:
         return self.snapshot()
 
     async def status(
-        self, wait_for_slot: int | None = None, timeout_s: float | None = None
+        self,
+        wait_for_slot: int | None = None,
+        timeout_s: float | None = None,
+        *,
+        episode: int | None = None,
     ) -> WorldSnapshot:
         """Current state; with ``wait_for_slot`` block until that slot began, the episode ended
-        or a new episode started, at most ``timeout_s`` (capped by ``max_wait_s``)."""
+        or a new episode started, at most ``timeout_s`` (capped by ``max_wait_s``).
+
+        ``episode`` is the episode the caller counts ``wait_for_slot`` in (default: the current
+        one). A caller that has not seen a reset yet names the episode it saw, so the reset ends
+        its wait even when the reset came before its request; waiting for slot 1 of the new
+        episode instead would hold it until the partner's slot 0 closed without it."""
         if timeout_s is not None and not (math.isfinite(timeout_s) and timeout_s >= 0):
             raise WorldRequestError(
                 "INVALID_ARGUMENT", f"timeout_s must be finite and >= 0, got {timeout_s}"
             )
-        if wait_for_slot is None or wait_for_slot <= self._slot:
+        if episode is None:
+            episode = self._episode
+        if wait_for_slot is None or episode != self._episode or wait_for_slot <= self._slot:
             return self.snapshot()
         wait = self._max_wait_s if not timeout_s else min(timeout_s, self._max_wait_s)
-        episode = self._episode
 
         def _ready() -> bool:
             return (

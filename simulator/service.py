@@ -99,7 +99,8 @@ class WorldServicer(world_pb2_grpc.WorldServicer):
 
     async def _status(self, request: world_pb2.StatusRequest) -> world_pb2.WorldStatus:
         wait = int(request.wait_for_slot) or None
-        snap = await self.clock.status(wait, request.timeout_s)
+        episode = int(request.episode) if request.HasField("episode") else None
+        snap = await self.clock.status(wait, request.timeout_s, episode=episode)
         return status_proto(snap)
 
     async def _call(self, context: grpc.aio.ServicerContext, fn: Callable):

@@ -130,13 +130,19 @@ class SimRobot:
             if self._episode < 0:
                 st = await self._call(self.world.status())  # first look: take what is there
                 if st.episode == 0:
-                    st = await self._call(self.world.status(wait_for_slot=1, timeout_s=wait))
+                    # no episode yet: wait for the front UGV's reset; naming episode 0 makes a
+                    # reset that lands before this request end the wait too
+                    st = await self._call(
+                        self.world.status(wait_for_slot=1, timeout_s=wait, episode=0)
+                    )
             elif self.current is not None and self.current.done:
                 # over: poll for the front UGV's reset (a slot wait would skip the new slot 0)
                 st = await self._call(self.world.status())
             else:
                 st = await self._call(
-                    self.world.status(wait_for_slot=max(target, 1), timeout_s=wait)
+                    self.world.status(
+                        wait_for_slot=max(target, 1), timeout_s=wait, episode=self._episode
+                    )
                 )
             if st.episode == 0:
                 continue  # no episode yet: the front UGV resets the world

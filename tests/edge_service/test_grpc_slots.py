@@ -85,6 +85,33 @@ def test_deadline_reuses_last_latent(start_edge, connect, expected) -> None:
     assert 'ugvedge_edge_slots_processed_total{path="deadline"} 1.0' in metrics
 
 
+def test_late_first_frame_gets_the_downlink_its_stream_missed(start_edge, connect) -> None:
+    """Slot 0 is processed at the deadline before the rear's stream attached (streams attach
+    with their first frame), so the rear's downlink had nowhere to go; its late slot-0 frame
+    is dropped as usual and answered with that downlink, so the rear does not wait until its own
+    downlink deadline."""
+    edge = start_edge(default_strategy="fixed:7", slot_deadline_s=0.2)
+    pair = connect(edge, "pair-l")
+    front, rear = pair["front"], pair["rear"]
+    front.send(0, k=10)
+    df = front.stream.recv()
+    assert df.slot == 0 and not df.stop
+    rear.send(0, k=20)
+    dr = rear.stream.recv(1)
+    assert dr.slot == 0 and not dr.stop and dr.next_k == 7
+    assert rear.stream.nothing_within(0.3)  # once: not a second copy
+    front.send(1), rear.send(1)
+    assert front.stream.recv().slot == 1 and rear.stream.recv().slot == 1
+    rear.send(1)  # a duplicate of an answered slot: nothing is resent
+    front.send(2), rear.send(2)
+    assert front.stream.recv().slot == 2 and rear.stream.recv().slot == 2
+    metrics = httpx.get(f"{edge.admin_url}/metrics").text
+    assert "ugvedge_edge_downlinks_resent_total 1.0" in metrics
+    assert "ugvedge_edge_downlinks_undeliverable_total 1.0" in metrics
+    stats = httpx.get(f"{edge.admin_url}/v1/stats", params={"pair": "pair-l"}).json()
+    assert stats["frames"]["late"] == 1 and stats["frames"]["dropped_late"] == 1
+
+
 def test_newer_slot_supersedes_a_lost_frame(start_edge, connect) -> None:
     edge = start_edge(default_strategy="fixed:7", slot_deadline_s=5.0)
     pair = connect(edge, "pair-s")

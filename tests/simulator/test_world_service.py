@@ -346,3 +346,27 @@ def test_reset_wakes_a_waiting_client(server: ServerThread) -> None:
             assert st.episode == first.episode + 1 and st.seed == SEED + 7 and st.slot == 0
 
     asyncio.run(scenario())
+
+
+def test_a_wait_naming_its_episode_ends_at_a_reset_it_had_not_seen(server: ServerThread) -> None:
+    """A reset that lands between a client's look and its wait: naming the episode it saw makes
+    the wait return the new episode's slot 0 at once; unnamed, the wait counts the slot in the new
+    episode: it lasts until that slot begins (here nobody drives: the whole timeout)."""
+
+    async def scenario() -> None:
+        async with WorldClient(server.target) as a, WorldClient(server.target) as b:
+            seen = await b.status()
+            await a.reset(SEED)
+            t0 = time.monotonic()
+            st = await b.status(wait_for_slot=seen.slot + 1, timeout_s=3, episode=seen.episode)
+            assert time.monotonic() - t0 < DEADLINE_S / 2
+            assert (st.episode, st.slot) == (seen.episode + 1, 0)
+
+            seen = await b.status()
+            await a.reset(SEED)
+            t0 = time.monotonic()
+            st = await b.status(wait_for_slot=seen.slot + 1, timeout_s=1.0)
+            assert time.monotonic() - t0 >= 0.9
+            assert (st.episode, st.slot) == (seen.episode + 1, 0)
+
+    asyncio.run(scenario())

@@ -123,18 +123,7 @@ def _shipped_models() -> Path | None:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "models",
-    [
-        "stand-in",
-        pytest.param(
-            "shipped",
-            marks=pytest.mark.xfail(
-                strict=False,
-                reason="seen once in CI (2026-12-15) with the retrained pi3 (k ~1-10): the "
-                "distributed episode dropped the box at slot 2, the in-process one at slot 142; "
-                "passes when rerun. A start-of-episode race, open (see the issue 6/7 note)",
-            ),
-        ),
-    ],
+    ["stand-in", "shipped"],
 )
 def test_distributed_run_equals_in_process_pair(
     tmp_path: Path, stand_in_models: Path, dist, models: str
@@ -147,18 +136,8 @@ def test_distributed_run_equals_in_process_pair(
         pytest.skip("no trained artifacts shipped in models/ yet")
     s = dist.stack_settings(tmp_path, models_dir)
     clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED))
-    if _failsafe_slots(clients):
-        # The comparison presumes lock-step: no UGV fell back to its fail-safe. In two CI runs
-        # out of ~8 the rear's first frame of the episode came later than the edge's 5 s slot
-        # deadline (this whole stack shares the test process and its GIL), so slot 0 was
-        # answered without it and the rear timed out; that is the fail-safe working, not a
-        # mismatch. Run once more from a fresh stack; a second fail-safe fails the test.
-        first = _failsafe_slots(clients)
-        (tmp_path / "rerun").mkdir()
-        s = dist.stack_settings(tmp_path / "rerun", models_dir)
-        clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED))
-        again = _failsafe_slots(clients)
-        assert not again, f"fail-safe in both runs: {first}, then {again}"
+    # the comparison presumes lock-step: no UGV fell back to its fail-safe
+    assert not _failsafe_slots(clients), _failsafe_slots(clients)
     result = clients.front.stats.episode_results[0]
     dist_cmds = [c for c in rec.commands if c[0] == 1]
 

@@ -47,12 +47,14 @@ class DriveRequest(_message.Message):
     def __init__(self, role: _Optional[_Union[_common_pb2.Role, str]] = ..., slot: _Optional[int] = ..., command: _Optional[_Union[_common_pb2.Command, _Mapping]] = ..., apply_delay_s: _Optional[float] = ...) -> None: ...
 
 class StatusRequest(_message.Message):
-    __slots__ = ("wait_for_slot", "timeout_s")
+    __slots__ = ("wait_for_slot", "timeout_s", "episode")
     WAIT_FOR_SLOT_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
     wait_for_slot: int
     timeout_s: float
-    def __init__(self, wait_for_slot: _Optional[int] = ..., timeout_s: _Optional[float] = ...) -> None: ...
+    episode: int
+    def __init__(self, wait_for_slot: _Optional[int] = ..., timeout_s: _Optional[float] = ..., episode: _Optional[int] = ...) -> None: ...
 
 class WorldStatus(_message.Message):
     __slots__ = ("episode", "seed", "slot", "sim_time_s", "done", "outcome", "reason", "shm_key")
