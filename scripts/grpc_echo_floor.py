@@ -2,7 +2,7 @@
 one Downlink written per UplinkFrame, no pairing, no inference) under the benchmark's load
 generator; prints the server's per-thread CPU and the clients' round trips.
 
-Usage: [UGVEDGE_GRPC_POLLER_IO=1] .venv/bin/python scripts/grpc_echo_floor.py [PAIRS]
+Usage: [UGVEDGE_GRPC_POLLER_IO=0] .venv/bin/python scripts/grpc_echo_floor.py [PAIRS]
 (the variable: gRPC I/O on the polling thread, ugvedge/grpc_runtime.py)
 """
 

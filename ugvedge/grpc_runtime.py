@@ -8,10 +8,11 @@ wake-up and a context switch. On the 2-core edge machine, a bare grpc.aio server
 EventEngine endpoint experiments off makes the polling thread do the socket I/O itself (gRPC's
 long-standing epoll path).
 
-**Opt-in** (``UGVEDGE_GRPC_POLLER_IO=1``): with it, the distributed pair test's
-start-of-episode race (the rear's first frame later than the edge's slot deadline, its UGV then
-timing out; seen with gRPC's defaults too) came in 2 of 4 local runs against 0 of 4 without, and
-its effect on the real edge's p99 was not separable from the run-to-run spread.
+**On by default; ``UGVEDGE_GRPC_POLLER_IO=0`` turns it off.** It was opt-in for a while: with
+it, the distributed pair test's start-of-episode race came more often (2 of 4 local runs). That
+race was the rear UGV's World.Status wait, not gRPC (a reset landing between the rear's first
+look and its wait held it 5 s; fixed with ``StatusRequest.episode``), so the setting is the
+default again.
 
 ``GRPC_EXPERIMENTS`` is read once, when gRPC loads, so this runs from ``ugvedge/__init__`` and
 every top-level package imports ``ugvedge`` first. A ``GRPC_EXPERIMENTS`` already set in the
@@ -28,14 +29,14 @@ GRPC_EXPERIMENTS = (
 )
 
 
-OPT_IN = "UGVEDGE_GRPC_POLLER_IO"
+SWITCH = "UGVEDGE_GRPC_POLLER_IO"
 
 
 def configure_grpc_runtime() -> bool:
-    """With ``UGVEDGE_GRPC_POLLER_IO=1``: set ``GRPC_EXPERIMENTS`` unless the user did. False if
-    not asked for, or if gRPC was loaded already (too late for this process; children spawned
+    """Set ``GRPC_EXPERIMENTS`` unless the user did or ``UGVEDGE_GRPC_POLLER_IO=0``. False if
+    turned off, or if gRPC was loaded already (too late for this process; children spawned
     later still get it)."""
-    if os.environ.get(OPT_IN) != "1":
+    if os.environ.get(SWITCH, "1") == "0":
         return False
     os.environ.setdefault("GRPC_EXPERIMENTS", GRPC_EXPERIMENTS)
     return "grpc" not in sys.modules

@@ -9,14 +9,14 @@ import sys
 from ugvedge.grpc_runtime import GRPC_EXPERIMENTS
 
 
-def _child(code: str, env_extra: dict[str, str] | None = None, opt_in: bool = True) -> str:
+def _child(code: str, env_extra: dict[str, str] | None = None, on: bool = True) -> str:
     env = {
         k: v
         for k, v in os.environ.items()
         if k not in ("GRPC_EXPERIMENTS", "UGVEDGE_GRPC_POLLER_IO")
     }
-    if opt_in:
-        env["UGVEDGE_GRPC_POLLER_IO"] = "1"
+    if not on:
+        env["UGVEDGE_GRPC_POLLER_IO"] = "0"
     env.update(env_extra or {})
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
@@ -33,9 +33,10 @@ def test_set_before_grpc_loads_by_any_top_level_package() -> None:
         assert _child(code) == f"{GRPC_EXPERIMENTS} True", pkg
 
 
-def test_off_unless_asked_for() -> None:
+def test_on_by_default_off_when_turned_off() -> None:
     code = "import edge_service, os; print(repr(os.environ.get('GRPC_EXPERIMENTS')))"
-    assert _child(code, opt_in=False) == "None"
+    assert _child(code) == repr(GRPC_EXPERIMENTS)
+    assert _child(code, on=False) == "None"
 
 
 def test_a_users_setting_wins_and_late_import_is_reported() -> None:
