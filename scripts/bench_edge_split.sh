@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The edge's load split over N independent `ugvedge edge` processes (N = 1 or 2), each driven by
+# its own `ugvedge bench edge --target` with PAIRS/N pairs: what owning disjoint pair sets per
+# process would buy, measured before building it (docs/EDGE.md). Two load-generator processes in
+# all, as `ugvedge bench edge` uses; shipped models; one SQLite file (WAL) shared by the edges.
+# Usage: scripts/bench_edge_split.sh N OUTDIR [PAIRS]   (prints one line per edge)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+n=$1; out=$2; pairs=${3:-200}
+mkdir -p "$out"
+work=$(mktemp -d); trap 'kill ${edges[*]:-} 2>/dev/null || true; rm -rf "$work"' EXIT
+edges=()
+for i in $(seq 1 "$n"); do
+  .venv/bin/ugvedge --log-level WARNING edge --host 127.0.0.1 --port 0 --admin-port 0 \
+    --models-dir models --db "$work/edge.sqlite3" --ready-file "$work/ready$i.json" \
+    > "$work/edge$i.log" 2>&1 &
+  edges+=($!)
+done
+for i in $(seq 1 "$n"); do
+  for _ in $(seq 600); do [ -f "$work/ready$i.json" ] && break; sleep 0.2; done
+done
+loads=()
+for i in $(seq 1 "$n"); do
+  read -r g a < <(.venv/bin/python -c "import json,sys; r=json.load(open(sys.argv[1])); print(r['grpc_port'], r['admin_port'])" "$work/ready$i.json")
+  .venv/bin/ugvedge --log-level WARNING bench edge --target "127.0.0.1:$g" \
+    --admin "http://127.0.0.1:$a" --pairs $((pairs / n)) --clients $((2 / n)) \
+    --json "$out/split${n}_edge$i.json" > /dev/null 2> "$work/bench$i.err" &
+  loads+=($!)
+done
+wait "${loads[@]}"
+for i in $(seq 1 "$n"); do
+  .venv/bin/python -c "
+import json, sys
+r = json.load(open(sys.argv[1]))
+print(f\"edges={sys.argv[2]} edge={sys.argv[3]} pairs={r['pairs']} lost={r['frames_lost']} \"
+      f\"p50={r['slot_latency_ms_p50']}ms p99={r['slot_latency_ms_p99']}ms \"
+      f\"send_lag_p99={r['client_send_lag_ms_p99']}ms\")" "$out/split${n}_edge$i.json" "$n" "$i"
+done
