@@ -136,6 +136,7 @@ def test_bench_edge_small_run(tmp_path) -> None:
     assert res["pairs"] == 3 and res["frames_sent"] == 3 * 2 * 30
     assert res["frames_lost"] == 0 and res["frames_answered"] == res["frames_sent"]
     assert res["slots_measured"] > 0
+    assert res["batch_size_mean"] >= 1 and res["inference_ms_per_batch_mean"] > 0
     # the shipped, trained artifacts when models/ has them, labelled stand-ins otherwise
     from ugvedge.config import Settings
     from ugvedge_cli.bench.edge import _have_real_models

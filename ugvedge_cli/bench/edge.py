@@ -198,6 +198,8 @@ def _run_load(
     counters = _edge_counters(admin)
     n_batches = counters.get("ugvedge_edge_batch_size_count", 0.0)
     batch_mean = counters["ugvedge_edge_batch_size_sum"] / n_batches if n_batches else None
+    n_inf = counters.get("ugvedge_edge_inference_seconds_count", 0.0)
+    inf_ms = 1e3 * counters["ugvedge_edge_inference_seconds_sum"] / n_inf if n_inf else None
     total = LoadResult()
     for _ in procs:
         total.merge(LoadResult(**out.get(timeout=duration + 120)))
@@ -225,6 +227,8 @@ def _run_load(
         "client_rtt_ms_p99": _ms(_pct(total.rtt_s, 0.99)),
         "client_send_lag_ms_p99": _ms(_pct(total.send_lag_s, 0.99)) if total.send_lag_s else 0.0,
         "batch_size_mean": None if batch_mean is None else round(batch_mean, 2),
+        # whole run, warm-up included: the three policies' forwards + commands per batch
+        "inference_ms_per_batch_mean": None if inf_ms is None else round(inf_ms, 3),
         "edge_cpu_percent": (
             round(100 * (cpu1 - cpu0) / (t_cpu1 - t_cpu0), 1)
             if cpu0 is not None and cpu1 is not None
