@@ -8,20 +8,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 n=$1; out=$2; pairs=${3:-200}
 mkdir -p "$out"
-work=$(mktemp -d); trap 'kill ${edges[*]:-} 2>/dev/null || true; rm -rf "$work"' EXIT
-edges=()
+source scripts/edge_proc.sh
+work=$(mktemp -d); trap 'kill ${EDGE_PIDS[*]:-} 2>/dev/null || true; rm -rf "$work"' EXIT
 for i in $(seq 1 "$n"); do
-  .venv/bin/ugvedge --log-level WARNING edge --host 127.0.0.1 --port 0 --admin-port 0 \
-    --models-dir models --db "$work/edge.sqlite3" --ready-file "$work/ready$i.json" \
-    > "$work/edge$i.log" 2>&1 &
-  edges+=($!)
-done
-for i in $(seq 1 "$n"); do
-  for _ in $(seq 600); do [ -f "$work/ready$i.json" ] && break; sleep 0.2; done
+  start_edge "$work" "edge$i" "$work/edge.sqlite3" --models-dir models
 done
 loads=()
 for i in $(seq 1 "$n"); do
-  read -r g a < <(.venv/bin/python -c "import json,sys; r=json.load(open(sys.argv[1])); print(r['grpc_port'], r['admin_port'])" "$work/ready$i.json")
+  ports=$(edge_ports "$work" "edge$i"); read -r g a <<< "$ports"
   .venv/bin/ugvedge --log-level WARNING bench edge --target "127.0.0.1:$g" \
     --admin "http://127.0.0.1:$a" --pairs $((pairs / n)) --clients $((2 / n)) \
     --json "$out/split${n}_edge$i.json" > /dev/null 2> "$work/bench$i.err" &

@@ -5,14 +5,12 @@
 # Usage: PAIRS=200 bash scripts/edge_schedstat.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source scripts/edge_proc.sh
 out=$(mktemp -d)
-.venv/bin/python -m ugvedge_cli.main --log-level WARNING edge --host 127.0.0.1 --port 0 \
-  --admin-port 0 --db "$out/edge.sqlite3" --ready-file "$out/ready.json" > "$out/edge.log" 2>&1 &
-edge=$!
+start_edge "$out" edge "$out/edge.sqlite3"
+edge=${EDGE_PIDS[0]}
 trap 'kill $edge 2>/dev/null || true; rm -rf "$out"' EXIT
-for _ in $(seq 300); do [[ -f "$out/ready.json" ]] && break; sleep 0.2; done
-port() { .venv/bin/python -c "import json,sys;print(json.load(open(sys.argv[1]))[sys.argv[2]])" "$out/ready.json" "$1"; }
-grpc_port=$(port grpc_port); admin_port=$(port admin_port)
+ports=$(edge_ports "$out" edge); read -r grpc_port admin_port <<< "$ports"
 snap() { for t in /proc/$edge/task/*; do echo "$(basename "$t") $(tr ' ' _ < "$t/comm") $(cat "$t/schedstat")"; done | sort; }
 (sleep 6; snap > "$out/s0"; sleep 5; snap > "$out/s1") &
 snaps=$!

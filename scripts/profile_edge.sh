@@ -6,15 +6,12 @@
 #   PAIRS=150 NATIVE=1 bash scripts/profile_edge.sh [OUT_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=${1:-runs/profile}; mkdir -p "$out"; rm -f "$out/ready.json" "$out"/edge.sqlite3*
-.venv/bin/python -m ugvedge_cli.main --log-level WARNING edge --host 127.0.0.1 --port 0 \
-  --admin-port 0 --db "$out/edge.sqlite3" --strategy drl --ready-file "$out/ready.json" \
-  > "$out/edge.log" 2>&1 &
-edge=$!
+source scripts/edge_proc.sh
+out=${1:-runs/profile}; mkdir -p "$out"; rm -f "$out"/edge.sqlite3*
+start_edge "$out" edge "$out/edge.sqlite3" --strategy drl
+edge=${EDGE_PIDS[0]}
 trap 'kill $edge 2>/dev/null || true' EXIT
-for _ in $(seq 200); do [[ -f "$out/ready.json" ]] && break; sleep 0.2; done
-port() { .venv/bin/python -c "import json,sys;print(json.load(open(sys.argv[1]))[sys.argv[2]])" "$out/ready.json" "$1"; }
-grpc_port=$(port grpc_port); admin_port=$(port admin_port)
+ports=$(edge_ports "$out" edge); read -r grpc_port admin_port <<< "$ports"
 snap() { for t in /proc/$edge/task/*; do echo "$(basename "$t") $(tr ' ' _ < "$t/comm") $(awk '{print $14+$15}' "$t/stat")"; done; }
 (sleep 4; snap | sort > "$out/ticks0"; sleep 5; snap | sort > "$out/ticks1") &
 ticks=$!

@@ -70,6 +70,12 @@ def _edge_counters(admin: str) -> dict[str, float]:
     return vals
 
 
+def _hist_mean(vals: dict[str, float], name: str) -> float | None:
+    """Mean of a Prometheus histogram/summary from its ``_sum`` and ``_count``."""
+    n = vals.get(f"{name}_count", 0.0)
+    return vals[f"{name}_sum"] / n if n else None
+
+
 def _sum(vals: dict[str, float], prefix: str) -> int:
     return int(sum(v for k, v in vals.items() if k.startswith(prefix)))
 
@@ -196,10 +202,8 @@ def _run_load(
     ccpu1 = [_cpu_seconds(p.pid) for p in procs if p.pid]
     client_cpu = sum((b or 0.0) - (a or 0.0) for a, b in zip(ccpu0, ccpu1, strict=False))
     counters = _edge_counters(admin)
-    n_batches = counters.get("ugvedge_edge_batch_size_count", 0.0)
-    batch_mean = counters["ugvedge_edge_batch_size_sum"] / n_batches if n_batches else None
-    n_inf = counters.get("ugvedge_edge_inference_seconds_count", 0.0)
-    inf_ms = 1e3 * counters["ugvedge_edge_inference_seconds_sum"] / n_inf if n_inf else None
+    batch_mean = _hist_mean(counters, "ugvedge_edge_batch_size")
+    inf_s = _hist_mean(counters, "ugvedge_edge_inference_seconds")
     total = LoadResult()
     for _ in procs:
         total.merge(LoadResult(**out.get(timeout=duration + 120)))
@@ -228,7 +232,7 @@ def _run_load(
         "client_send_lag_ms_p99": _ms(_pct(total.send_lag_s, 0.99)) if total.send_lag_s else 0.0,
         "batch_size_mean": None if batch_mean is None else round(batch_mean, 2),
         # whole run, warm-up included: the three policies' forwards + commands per batch
-        "inference_ms_per_batch_mean": None if inf_ms is None else round(inf_ms, 3),
+        "inference_ms_per_batch_mean": None if inf_s is None else round(1e3 * inf_s, 3),
         "edge_cpu_percent": (
             round(100 * (cpu1 - cpu0) / (t_cpu1 - t_cpu0), 1)
             if cpu0 is not None and cpu1 is not None
