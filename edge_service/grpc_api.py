@@ -2,7 +2,8 @@
 
 Control uses the explicit read/write API: a reader task takes frames off the stream and hands
 them to the service, the handler coroutine writes whatever lands in the stream's outbound queue.
-A refused frame turns into ``context.abort`` with its precise status (see service.py for why).
+The stream is bound to its session from its metadata before any frame is read; a refused binding
+or frame turns into ``context.abort`` with its precise status (see service.py for why).
 
 Requests are registered with lenient deserializers (``ugvedge.lenient_rpc``): bytes that are not a
 valid message of the method's type reach the handler as ``Undecodable`` and are answered
@@ -59,6 +60,11 @@ class EdgeOffloadServicer(edge_pb2_grpc.EdgeOffloadServicer):
 
     async def Control(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
         ch = self.service.open_stream(context.peer())
+        try:
+            self.service.bind_stream(ch, context.invocation_metadata())
+        except Rejected as exc:
+            self.service.close_stream(ch)
+            await context.abort(exc.code, exc.message)
         reader = asyncio.create_task(self._read(context, ch), name=f"edge-read-{ch.id}")
         try:
             while True:

@@ -26,10 +26,9 @@ from edge_service.pairing import SlotJob
 from edge_service.policies import PolicySet
 from ugvedge.config import ChannelSettings, SimSettings
 from ugvedge.observation import front_commands, policy_observations, rear_commands
+from ugvedge.slot_rules import observed_gain_db
 
 log = logging.getLogger(__name__)
-
-_NO_GAIN_DB = 0.0  # a frame without a proxy stamp: the middle of the level range
 
 
 def infer_batch(
@@ -40,7 +39,8 @@ def infer_batch(
     xr = np.stack([j.x_rear for j in jobs])
     goals = np.asarray([j.goal for j in jobs], dtype=np.float64)
     gains = np.asarray(
-        [(_gain(j.gains_db[0]), _gain(j.gains_db[1])) for j in jobs], dtype=np.float64
+        [(observed_gain_db(j.gains_db[0]), observed_gain_db(j.gains_db[1])) for j in jobs],
+        dtype=np.float64,
     )
     s12, s3 = policy_observations(xf, xr, goals, gains[:, 0], gains[:, 1], sim, channel)
     a1, a2 = policies.control(s12)
@@ -65,10 +65,6 @@ def infer_batch(
         job.next_k = job.strategy.choose(
             pair_id=job.pair.pair_id, slot=job.slot, gains_db=job.gains_db, pi3_k=pi3_k.get(i)
         )
-
-
-def _gain(g: float | None) -> float:
-    return _NO_GAIN_DB if g is None else g
 
 
 class Batcher:

@@ -14,7 +14,6 @@ import asyncio
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -70,7 +69,7 @@ async def _drive_pair(
 ) -> None:
     import grpc
 
-    from ugvedge.frames import build_uplink_frame, role_to_proto
+    from ugvedge.frames import StreamBinding, build_uplink_frame, role_to_proto
     from ugvedge.v1 import edge_pb2
 
     roles = ("front", "rear")
@@ -89,7 +88,19 @@ async def _drive_pair(
         res.join_failures += 1
         res.stream_errors.append(f"join {pair_id}: {exc}")
         return
-    calls = {r: stub.Control() for r in roles}
+    calls = {
+        r: stub.Control(
+            metadata=StreamBinding(
+                token=joins[r].session_token,
+                pair_id=pair_id,
+                role=r,
+                codec_id=joins[r].codec_id,
+                codec_version=joins[r].codec_version,
+                dtype=spec.dtype,
+            ).metadata()
+        )
+        for r in roles
+    }
     # lock-step semantics (docs/EDGE.md): a downlink for slot s answers every frame of that role
     # with slot <= s, e.g. a late frame whose slot was already answered at the deadline
     outstanding: dict[str, dict[int, float]] = {r: {} for r in roles}
@@ -119,15 +130,6 @@ async def _drive_pair(
             res.stream_errors.append(f"{pair_id}/{role}: {type(exc).__name__}: {exc}")
 
     readers = [asyncio.create_task(reader(r)) for r in roles]
-    # the client needs only what Join told it: codec id, version and latent size
-    codecs = {
-        r: SimpleNamespace(
-            codec_id=joins[r].codec_id,
-            version=joins[r].codec_version,
-            latent_dim=joins[r].latent_dim,
-        )
-        for r in roles
-    }
     n_slots = int(math.floor(spec.duration_s * spec.rate_hz))
     phase = 0.0 if spec.aligned else float(rng.uniform(0, 1.0 / spec.rate_hz))
     loop = asyncio.get_running_loop()
@@ -144,16 +146,11 @@ async def _drive_pair(
             for r in roles:
                 k = int(rng.integers(spec.k_min, spec.k_max + 1))
                 frame = build_uplink_frame(
-                    token=joins[r].session_token,
-                    pair_id=pair_id,
                     role=r,
                     slot=slot,
                     latent_z=pool[slot % len(pool), :k],
-                    k=k,
-                    codec=codecs[r],  # type: ignore[arg-type]
                     dtype=spec.dtype,
                     goal=(5.0, 0.1, -0.05) if r == "front" else None,
-                    scan_time_s=slot / spec.rate_hz,
                     episode_seed=0,  # no episode: the proxy's channel for layout seed 0
                 )
                 if slot <= answered_upto[r]:

@@ -9,11 +9,16 @@ Frames wait per slot. Slots are processed in increasing order, each exactly once
 - *deadline*: ``slot_deadline_s`` after its first frame, if the partner's frame is still
   missing and the partner has not moved on (its frame may just be held longer by the uplink).
 
-A slot processed without a role's frame uses that role's newest decompressed latent (the codec
-mean before any frame) and counts a *late* frame for it. A frame for a slot already processed
-is *dropped late* (counted; its latent still becomes the role's newest). Both roles get a
-downlink for every processed slot, so a UGV whose frame was late still gets a command in
-lock-step; a client therefore takes the downlink with the newest slot >= its own as its answer.
+What a slot processed without a role's frame uses for it (latent, gain, goal, the T_up its
+downlink reports) is ``ugvedge.slot_rules``, the rules the in-process pair runs too: the role's
+newest decompressed latent of the episode (the codec mean before any frame), its last stamped
+gain, the last goal received, the largest T_up of the slot's present frames; the slot counts a
+*late* frame for it. A frame for a slot already processed is *dropped late* (counted; its
+latent still becomes the role's newest). Both roles get a downlink for every processed slot, so
+a UGV whose frame was late still gets a command in lock-step; a client therefore takes the
+downlink with the newest slot >= its own as its answer. An episode's end (``end_episode``:
+ReportEpisode, or a role's slot clock back at 0) forgets what is reused and sets the pair's
+``next_k`` back to the strategy's initial k, so an episode does not depend on the one before.
 A stream that had not attached when that downlink was made (streams attach with their first
 frame) gets the role's newest downlink when its dropped-late frame comes, instead of nothing.
 
@@ -48,6 +53,7 @@ from edge_service.store import EdgeStore
 from edge_service.strategies import KStrategy
 from edge_service.streams import Outbound, StreamChannel
 from ugvedge.config import ROLES
+from ugvedge.slot_rules import EdgeMemory, slot_view
 from ugvedge.v1 import edge_pb2
 
 log = logging.getLogger(__name__)
@@ -55,7 +61,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(slots=True)
 class RoleFrame:
-    """What the edge keeps of one accepted frame."""
+    """What the edge keeps of one accepted frame (an ``ugvedge.slot_rules.Arrival``)."""
 
     slot: int
     latent: np.ndarray  # decompressed x~, (latent_dim,)
@@ -81,6 +87,7 @@ class SlotJob:
     strategy: KStrategy
     path: str
     t_ready: float
+    episode: int = 0  # PairState.episode_no when the slot was processed
     commands: dict[str, tuple[float, float]] = field(default_factory=dict)
     next_k: tuple[int, int] | None = None
     error: str | None = None
@@ -114,11 +121,10 @@ class PairState:
     pending: dict[int, dict[str, RoleFrame]] = field(default_factory=dict)  # slot -> frames
     last_slot: dict[str, int] = field(default_factory=lambda: dict.fromkeys(ROLES, -1))
     restarted: set[str] = field(default_factory=set)  # roles that reset to slot 0 this episode
-    last_latent: dict[str, np.ndarray] = field(default_factory=dict)
-    last_goal: tuple[float, float, float] | None = None
-    last_gain_db: dict[str, float] = field(default_factory=dict)
+    memory: EdgeMemory = field(default_factory=EdgeMemory)  # reused for missing frames
     last_done: int = -1
     next_k: dict[str, int] = field(default_factory=dict)
+    episode_no: int = 0  # episodes ended on this pair (end_episode)
     episode: EpisodeAcc = field(default_factory=EpisodeAcc)
     counts: dict[str, int] = field(
         default_factory=lambda: {
@@ -190,6 +196,12 @@ class PairCoordinator:
             p = self.pairs[pair_id] = PairState(pair_id, strategy, next_k=dict.fromkeys(ROLES, k0))
             self.metrics.pairs.set(len(self.pairs))
         return p
+
+    def episode_initial_k(self, p: PairState) -> int:
+        """The k both UGVs of ``p`` use in slot 0 of every episode (``JoinReply.initial_k``):
+        the pair's strategy's initial k. A UGV keeps its own k, the last ``next_k`` it got,
+        when it rejoins mid-episode (ugvedge.slot_rules, rule 5)."""
+        return self.initial_k(p.strategy)
 
     def attach(self, ch: StreamChannel) -> None:
         """Make ``ch`` the stream of its session's role; an older stream of it is ended."""
@@ -329,19 +341,20 @@ class PairCoordinator:
             self._pop_and_process(p, slot, "superseded")
 
     def end_episode(self, p: PairState) -> None:
-        """Process what is pending and start slot numbering afresh (ReportEpisode)."""
+        """Process what is pending and start the next episode afresh (ReportEpisode, restart):
+        slot numbering from 0, nothing reused, k back at the strategy's initial k (the k
+        ``JoinReply.initial_k`` gives and every UGV uses in slot 0, ugvedge.slot_rules)."""
         self.flush(p)
         p.last_downlink.clear()
         p.last_done = -1
         p.last_slot = dict.fromkeys(ROLES, -1)
         p.restarted = set()
+        p.memory.clear()
+        p.next_k = dict.fromkeys(ROLES, self.initial_k(p.strategy))
+        p.episode_no += 1
 
     def _refresh_last(self, p: PairState, role: str, rf: RoleFrame) -> None:
-        p.last_latent[role] = rf.latent
-        if rf.goal is not None:
-            p.last_goal = rf.goal
-        if rf.gain_db is not None:
-            p.last_gain_db[role] = rf.gain_db
+        p.memory.remember(role, rf)
 
     def _on_deadline(self, entry: tuple[PairState, int, dict[str, RoleFrame]]) -> None:
         p, slot, _frames = entry
@@ -359,38 +372,35 @@ class PairCoordinator:
         self._process(p, slot, frames, path)
 
     def _process(self, p: PairState, slot: int, frames: dict[str, RoleFrame], path: str) -> None:
-        """Turn one slot's frames (missing roles: last latent, counted late) into a SlotJob."""
+        """Turn one slot's frames into a SlotJob: missing roles per ``ugvedge.slot_rules``
+        (counted late)."""
         if slot > p.last_done:
             p.last_done = slot
-        ff = frames.get("front")
-        fr = frames.get("rear")
-        if ff is None:
-            xf, tf, gf = self._missing(p, "front")
-        else:
-            xf, tf, gf = ff.latent, ff.t_up_s or 0.0, ff.gain_db
-            self._record_frame(p, "front", ff)
-        if fr is None:
-            xr, tr, gr = self._missing(p, "rear")
-        else:
-            xr, tr, gr = fr.latent, fr.t_up_s or 0.0, fr.gain_db
-            self._record_frame(p, "rear", fr)
+        view = slot_view(frames, p.memory, self.priors)
+        for role in ROLES:
+            rf = frames.get(role)
+            if rf is None:
+                self._missing(p, role)
+            else:
+                self._record_frame(p, role, rf)
         if path == "complete":
-            assert ff is not None and fr is not None
+            ff, fr = frames["front"], frames["rear"]
             t_ready = ff.t_recv if ff.t_recv > fr.t_recv else fr.t_recv
         else:
             t_ready = time.perf_counter()
         job = SlotJob(
             pair=p,
             slot=slot,
-            x_front=xf,
-            x_rear=xr,
-            goal=(ff.goal if ff is not None else None) or p.last_goal or (0.0, 0.0, 0.0),
-            gains_db=(gf, gr),
-            t_up_s={"front": tf, "rear": tr},
-            present=tuple(r for r in ROLES if r in frames),
+            x_front=view.latent["front"],
+            x_rear=view.latent["rear"],
+            goal=view.goal,
+            gains_db=(view.gain_db["front"], view.gain_db["rear"]),
+            t_up_s=view.t_up_s,
+            present=view.present,
             strategy=p.strategy,
             path=path,
             t_ready=t_ready,
+            episode=p.episode_no,
         )
         p.counts["slots"] += 1
         ep = p.episode
@@ -404,11 +414,11 @@ class PairCoordinator:
             return
         self.dispatch(job)
 
-    def _missing(self, p: PairState, role: str) -> tuple[np.ndarray, float, float | None]:
-        """A role without a frame in the slot: its newest latent, no T_up, its last gain."""
+    def _missing(self, p: PairState, role: str) -> None:
+        """Count a role without a frame in a processed slot (what stands in for it:
+        ``ugvedge.slot_rules.slot_view``)."""
         self.count(p, role, "late")
         self.metrics.late_by_role[role].inc()
-        return p.last_latent.get(role, self.priors[role]), 0.0, p.last_gain_db.get(role)
 
     def _record_frame(self, p: PairState, role: str, rf: RoleFrame) -> None:
         ep = p.episode
@@ -425,7 +435,8 @@ class PairCoordinator:
     def finish(self, job: SlotJob) -> None:
         """Send both roles the job's downlinks (or a stop when inference failed)."""
         p = job.pair
-        if job.next_k is not None:
+        if job.next_k is not None and job.episode == p.episode_no:
+            # (a slot flushed by end_episode may finish after it: its k is not the new one's)
             p.next_k = {"front": job.next_k[0], "rear": job.next_k[1]}
         outs: list[tuple[str, StreamChannel, edge_pb2.Downlink]] = []
         for role in ROLES:

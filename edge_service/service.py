@@ -1,22 +1,30 @@
 """The edge's state and rules, independent of transport: sessions, frame checks, pairs, episodes.
 
 The gRPC servicer and the admin API are thin adapters over this class; everything runs on one
-asyncio loop. Frame checks, in order (the first failing one answers):
+asyncio loop. A Control stream is bound to a session once, by its metadata
+(``ugvedge.frames.StreamBinding``); its checks, when the stream opens, in order:
 
-1. token known                          -> else UNAUTHENTICATED
-2. role set; token bound to the frame's pair and role, and to this stream's session
-                                        -> else INVALID_ARGUMENT / PERMISSION_DENIED
-3. slot order: repeat of the last slot  -> dropped and counted as duplicate (no error: a resend)
+1. a session token                      -> else UNAUTHENTICATED
+2. pair, role and dtype well-formed     -> else INVALID_ARGUMENT
+3. token known                          -> else UNAUTHENTICATED
+4. token bound to the stream's pair and role
+                                        -> else PERMISSION_DENIED
+5. codec id/version                     -> else FAILED_PRECONDITION
+
+Then every frame, in order:
+
+1. the stream's session is still the live one of its (pair, role) (no newer Join)
+                                        -> else UNAUTHENTICATED
+2. slot order: repeat of the last slot  -> dropped and counted as duplicate (no error: a resend)
                older than the last slot -> FAILED_PRECONDITION (counted out_of_order)
-4. codec id/version                     -> else FAILED_PRECONDITION
-5. 1 <= k <= 127, dtype, payload length, finite values, goal vector (front), finite stamp
-                                        -> else INVALID_ARGUMENT
+3. 1 <= k <= 127, payload length, finite values, goal vector (front: 3 finite floats; rear:
+   none), finite stamp                  -> else INVALID_ARGUMENT
 
-A refused frame ends *its* stream with that status (``context.abort``): a gRPC status is the
-only precise, standard error a stream can carry, and a client that sent a malformed frame is out
-of step anyway. Its session stays valid, so the UGV reopens a stream and goes on with the next
-slot; the partner's stream and all other pairs are untouched (the partner's slot is processed at
-the deadline with the refused side's last latent).
+A refused stream or frame ends *its* stream with that status (``context.abort``): a gRPC status
+is the only precise, standard error a stream can carry, and a client that sent a malformed frame
+is out of step anyway. Its session stays valid, so the UGV reopens a stream and goes on with the
+next slot; the partner's stream and all other pairs are untouched (the partner's slot is
+processed at the deadline with the refused side's last latent).
 """
 
 from __future__ import annotations
@@ -37,11 +45,17 @@ from edge_service.pairing import PairCoordinator, PairState, RoleFrame
 from edge_service.policies import PolicySet
 from edge_service.sessions import Session, SessionRegistry, SlotOrder, valid_pair_id
 from edge_service.store import EdgeStore, EpisodeRecord
-from edge_service.strategies import KStrategy, initial_k, parse_strategy
+from edge_service.strategies import KStrategy, initial_k, strategy_from_settings
 from edge_service.streams import StreamChannel
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import ROLES, Settings
-from ugvedge.frames import FrameError, decode_frame_latent, frame_goal, role_from_proto
+from ugvedge.frames import (
+    FrameError,
+    StreamBinding,
+    decode_frame_latent,
+    frame_goal,
+    role_from_proto,
+)
 from ugvedge.v1 import edge_pb2
 
 log = logging.getLogger(__name__)
@@ -63,7 +77,7 @@ class JoinResult:
     session: Session
     codec_id: str
     codec_version: str
-    initial_k: int
+    initial_k: int  # the k of slot 0 of every episode (ugvedge.slot_rules, rule 5)
     strategy: str
     latent_dim: int
 
@@ -147,14 +161,7 @@ class EdgeService:
 
     # -- strategies ----------------------------------------------------------------------------
     def parse_strategy(self, spec: str) -> KStrategy:
-        c, e = self.settings.codec, self.settings.edge
-        return parse_strategy(
-            spec,
-            k_min=c.k_min,
-            k_max=c.k_max,
-            seed=e.strategy_seed,
-            greedy_threshold_db=e.greedy_threshold_db,
-        )
+        return strategy_from_settings(spec, self.settings)
 
     def _strategy_for_new_pair(self, pair_id: str) -> KStrategy:
         spec = self._strategies.get(pair_id)
@@ -199,7 +206,12 @@ class EdgeService:
             request.encoder_version or "?",
         )
         return JoinResult(
-            sess, codec.codec_id, codec.version, p.next_k[role], p.strategy.spec, codec.latent_dim
+            sess,
+            codec.codec_id,
+            codec.version,
+            self.pairs.episode_initial_k(p),  # slot 0's k of every episode, not next_k
+            p.strategy.spec,
+            codec.latent_dim,
         )
 
     @staticmethod
@@ -223,34 +235,58 @@ class EdgeService:
         self.pairs.detach(ch, lost=not (ch.refused or self.draining))
         self.metrics.streams.set(len(self.channels))
 
-    def handle_frame(self, ch: StreamChannel, frame: edge_pb2.UplinkFrame) -> None:
-        """Check one frame and hand it to its pair; Rejected on the first failing check."""
-        t_recv = time.perf_counter()
-        sess = self.sessions.lookup(frame.session_token)
+    def bind_stream(self, ch: StreamChannel, metadata: Any) -> None:
+        """Bind ``ch`` to the session its metadata names; Rejected on the first failing check
+        (module docstring). Its frames are then checked against that binding."""
+        sess = None
         try:
             if self.draining:
                 raise Rejected(grpc.StatusCode.UNAVAILABLE, "edge is shutting down")
+            try:
+                binding = StreamBinding.from_metadata(metadata)
+            except FrameError as exc:
+                raise Rejected(grpc.StatusCode[exc.code], exc.message) from None
+            sess = self.sessions.lookup(binding.token)
             if sess is None:
                 raise Rejected(
                     grpc.StatusCode.UNAUTHENTICATED,
                     "unknown or expired session token; call Join first",
                 )
-            role = self._role(frame.role)
-            if frame.pair_id != sess.pair_id or role != sess.role:
+            if binding.pair_id != sess.pair_id or binding.role != sess.role:
                 raise Rejected(
                     grpc.StatusCode.PERMISSION_DENIED,
                     f"session token is bound to pair {sess.pair_id!r} role {sess.role}, the "
-                    f"frame claims pair {frame.pair_id!r} role {role}",
+                    f"stream claims pair {binding.pair_id!r} role {binding.role}",
                 )
-            if ch.session is not None and ch.session is not sess:
+            try:
+                binding.check_codec(self.codecs[sess.role])
+            except FrameError as exc:
+                raise Rejected(grpc.StatusCode[exc.code], exc.message) from None
+        except Rejected as exc:
+            ch.refused = True
+            self._count_rejected(sess, exc)
+            raise
+        ch.bound = sess
+        ch.dtype = binding.dtype
+
+    def handle_frame(self, ch: StreamChannel, frame: edge_pb2.UplinkFrame) -> None:
+        """Check one frame of a bound stream and hand it to its pair; Rejected on the first
+        failing check."""
+        t_recv = time.perf_counter()
+        sess = ch.bound
+        try:
+            if self.draining:
+                raise Rejected(grpc.StatusCode.UNAVAILABLE, "edge is shutting down")
+            if sess is None or self.sessions.lookup(sess.token) is not sess:
                 raise Rejected(
-                    grpc.StatusCode.PERMISSION_DENIED,
-                    f"this stream carries pair {ch.session.pair_id!r} role {ch.session.role}; "
-                    "open a new stream for another session",
+                    grpc.StatusCode.UNAUTHENTICATED,
+                    "this stream's session was replaced by a newer Join (or expired); open a "
+                    "new stream bound to the current session",
                 )
         except Rejected as exc:
             self._count_rejected(sess, exc)
             raise
+        role = sess.role
         if ch.session is None:
             ch.session = sess
             self.pairs.attach(ch)
@@ -271,7 +307,7 @@ class EdgeService:
                 f"{sess.pair_id!r} role {role}; slots must strictly increase",
             )
         try:
-            rf = self._decode(frame, role, slot, t_recv)
+            rf = self._decode(frame, role, ch.dtype, slot, t_recv)
         except Rejected as exc:
             self._count_rejected(sess, exc)
             raise
@@ -281,18 +317,14 @@ class EdgeService:
         self.pairs.submit(p, role, rf, restart=order is SlotOrder.RESTART)
 
     def _decode(
-        self, frame: edge_pb2.UplinkFrame, role: str, slot: int, t_recv: float
+        self, frame: edge_pb2.UplinkFrame, role: str, dtype: str, slot: int, t_recv: float
     ) -> RoleFrame:
         c = self.settings.codec
         try:
-            latent = decode_frame_latent(frame, self.codecs[role], c.k_min, c.k_max)
-            goal = frame_goal(frame)
+            latent = decode_frame_latent(frame, self.codecs[role], dtype, c.k_min, c.k_max)
+            goal = frame_goal(frame, role)
         except FrameError as exc:
             raise Rejected(grpc.StatusCode[exc.code], exc.message) from None
-        if role == "rear" and frame.HasField("goal"):
-            raise Rejected(
-                grpc.StatusCode.INVALID_ARGUMENT, "only the front UGV sends a goal vector"
-            )
         gain_db: float | None = None
         t_up: float | None = None
         if frame.HasField("channel"):
@@ -305,8 +337,6 @@ class EdgeService:
                 )
             if st.rate_bps > 0 or st.bits_on_air > 0:
                 gain_db, t_up = float(st.gain_db), float(st.t_up_s)
-        if not math.isfinite(frame.scan_time_s):
-            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "scan_time_s must be finite")
         return RoleFrame(
             slot=slot,
             latent=latent,

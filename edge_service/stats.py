@@ -1,4 +1,5 @@
-"""Pure statistics helpers of the edge: Wilson interval, histogram percentiles, T_up bins.
+"""Pure statistics helpers of the edge: Wilson interval (the core one), histogram percentiles,
+T_up bins.
 
 Stored statistics are histograms (k is an integer 1..127, so its histogram is exact; T_up uses
 fixed logarithmic bins) so that percentiles can be merged across time buckets, pairs and server
@@ -12,24 +13,22 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ugvedge.stats import wilson_interval as _core_wilson_interval
+
 K_BINS = 128  # index = k (0 unused); k is 1..127
 # T_up bin edges in seconds: 10 us .. 10 s, 10 bins per decade (relative bin width ~26%).
 T_UP_EDGES_S: np.ndarray = np.logspace(-5, 1, 61)
 T_UP_BINS = len(T_UP_EDGES_S) + 1  # bin 0: below 10 us, last bin: above 10 s
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion; (0, 1) when n == 0.
+# The edge's stats API has always used the exact 97.5% normal quantile, the core's default is
+# the rounded 1.96; the edge keeps its z so its reported intervals do not move.
+EDGE_WILSON_Z = 1.959963984540054
 
-    Chosen over the normal approximation because it stays inside [0, 1] and is sound for the
-    small episode counts and the near-1 success rates we care about."""
-    if n <= 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+
+def wilson_interval(successes: int, n: int, z: float = EDGE_WILSON_Z) -> tuple[float, float]:
+    """95% Wilson score interval (``ugvedge.stats.wilson_interval``) at the edge's z."""
+    return _core_wilson_interval(successes, n, z)
 
 
 def t_up_bin(t_up_s: float) -> int:

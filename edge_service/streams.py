@@ -52,7 +52,9 @@ class StreamChannel:
         self.peer = peer
         self.max_pending = max_pending
         self.queue: asyncio.Queue[Any] = asyncio.Queue()
-        self.session: Session | None = None
+        self.session: Session | None = None  # set with the first accepted frame (attach)
+        self.bound: Session | None = None  # the session the stream's metadata binds it to
+        self.dtype = "float32"  # the payload dtype of its binding
         self.last_frame_slot: int | None = None  # newest slot this client sent and we accepted
         self.last_answered_slot: int | None = None
         self.eof = False

@@ -20,7 +20,7 @@ from edge_service.metrics import EdgeMetrics
 from edge_service.service import EdgeService
 from edge_service.store import EdgeStore
 from ugvedge.config import Settings
-from ugvedge.frames import build_uplink_frame, role_to_proto
+from ugvedge.frames import StreamBinding, build_uplink_frame, role_to_proto
 from ugvedge.v1 import edge_pb2
 
 
@@ -40,17 +40,20 @@ async def main(npairs: int = 200, nslots: int = 60, batch: int = 16) -> None:
         pid = f"p{i:04d}"
         for r in ("front", "rear"):
             j = svc.join(edge_pb2.JoinRequest(pair_id=pid, role=role_to_proto(r)))
-            streams.append((pid, r, j, svc.open_stream()))
+            ch = svc.open_stream()
+            svc.bind_stream(ch, StreamBinding(
+                token=j.session.token, pair_id=pid, role=r, codec_id=codecs[r].codec_id,
+                codec_version=codecs[r].version, dtype="float32",
+            ).metadata())  # fmt: skip
+            streams.append((pid, r, j, ch))
     rows = []
     for slot in range(nslots):
         row = []
-        for pid, r, j, ch in streams:
+        for _pid, r, _j, ch in streams:
             k = int(rng.integers(1, 128))
             f = build_uplink_frame(
-                token=j.session.token, pair_id=pid, role=r, slot=slot,
-                latent_z=pool[slot % 64, :k], k=k, codec=codecs[r], dtype="float32",
+                role=r, slot=slot, latent_z=pool[slot % 64, :k], dtype="float32",
                 goal=(5.0, 0.1, -0.05) if r == "front" else None,
-                scan_time_s=slot / 10, episode_seed=0,
             )  # fmt: skip
             row.append((ch, edge_pb2.UplinkFrame.FromString(f.SerializeToString())))
         rows.append(row)

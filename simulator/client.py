@@ -50,6 +50,7 @@ class WorldScan:
     sim_time_s: float
     points: np.ndarray  # (N, 3) float32, robot frame (x fwd, y left, z up)
     goal: tuple[float, float, float] | None  # front UGV only
+    position_xy: tuple[float, float] | None = None  # true position at scan time (emulator)
 
     @classmethod
     def from_proto(cls, m: world_pb2.ScanReply) -> WorldScan:
@@ -59,7 +60,10 @@ class WorldScan:
         goal = None
         if m.HasField("goal"):
             goal = (m.goal.distance_m, m.goal.bearing_rad, m.goal.heading_error_rad)
-        return cls(slot=m.slot, sim_time_s=m.sim_time_s, points=pts, goal=goal)
+        position = (m.position.x_m, m.position.y_m) if m.HasField("position") else None
+        return cls(
+            slot=m.slot, sim_time_s=m.sim_time_s, points=pts, goal=goal, position_xy=position
+        )
 
 
 class WorldClient:

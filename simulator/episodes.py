@@ -20,6 +20,7 @@ import numpy as np
 
 from simulator.quiet import import_pybullet_quietly, quiet_stdout
 from ugvedge.config import SimSettings
+from ugvedge.stats import wilson_interval  # re-exported: summarize() and callers use it
 
 import_pybullet_quietly()
 from simulator.world import PrivilegedState, WarehouseWorld  # noqa: E402
@@ -194,17 +195,6 @@ def run_episodes(
 def _progress(bar: Any, results: list[EpisodeResult]) -> None:
     bar.update(1)
     bar.set_postfix(success=f"{sum(r.success for r in results) / len(results):.0%}")
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (95% by default)."""
-    if n <= 0:
-        return (0.0, 1.0)
-    phat = successes / n
-    denom = 1.0 + z * z / n
-    centre = (phat + z * z / (2 * n)) / denom
-    half = z * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def summarize(results: Iterable[EpisodeResult]) -> dict[str, Any]:

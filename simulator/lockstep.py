@@ -17,8 +17,10 @@ Clock rules:
   not both Drives came (a real robot does not wait); if physics is slower than real time the
   clock runs late, never early.
 * A Drive's command takes effect at sim time ``t * slot_s + apply_delay_s`` (scan time plus the
-  uplink delay); until then the previous command holds. The world applies it inside the slot's
-  physics steps (or a later slot's, if the delay is longer than a slot).
+  uplink delay, ``ugvedge.slot_rules.command_apply_time``); until then the previous command
+  holds. The world applies it inside the slot's physics steps (or a later slot's, if the delay
+  is longer than a slot), tagged with slot ``t``: a command whose apply time comes after that of
+  a newer slot's command is discarded and counted (``WorldSnapshot.stale_commands``).
 
 Bad requests raise ``WorldRequestError`` with a gRPC status-code *name*; the service maps it.
 """
@@ -38,6 +40,7 @@ from typing import Any, Literal, Protocol, TypeVar
 import numpy as np
 
 from ugvedge.config import ROLES, SimSettings
+from ugvedge.slot_rules import command_apply_time
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +67,16 @@ class SteppableWorld(Protocol):
     def reset(self, seed: int) -> None: ...
     def scan(self, role: str) -> np.ndarray: ...
     def set_command(
-        self, role: str, linear: float, angular: float, apply_at_sim_time: float
-    ) -> None: ...
+        self,
+        role: str,
+        linear: float,
+        angular: float,
+        apply_at_sim_time: float,
+        *,
+        slot: int | None = None,
+    ) -> bool: ...
+    @property
+    def stale_commands(self) -> dict[str, int]: ...
     def step_slot(self) -> None: ...
     def goal_vector(self) -> tuple[float, float, float]: ...
     def outcome(self) -> Any: ...
@@ -84,6 +95,7 @@ class WorldSnapshot:
     outcome: str  # "", "success", "failure"
     reason: str
     shm_key: int
+    stale_commands: int = 0  # this episode's commands discarded for answering an older slot
 
 
 @dataclass(frozen=True)
@@ -92,6 +104,7 @@ class ScanResult:
     sim_time_s: float
     points: np.ndarray  # (N, 3) float32, robot frame
     goal: tuple[float, float, float] | None  # front only
+    position_xy: tuple[float, float] | None = None  # true position at scan time (emulator)
 
 
 @dataclass(frozen=True)
@@ -131,6 +144,7 @@ class LockStepWorld:
         self._slot = 0
         self._sim_time = 0.0
         self._outcome: tuple[str, str] | None = None  # (outcome, reason) once done
+        self._stale_commands = 0  # this episode's, as the world counted them after the last slot
         self._pending: dict[str, _Drive] = {}
         self._closing_slot: int | None = None  # slot whose physics is running
         self._scan_cache: dict[tuple[int, int, str], ScanResult] = {}
@@ -174,6 +188,7 @@ class LockStepWorld:
             outcome=outcome,
             reason=reason,
             shm_key=self.shm_key,
+            stale_commands=self._stale_commands,
         )
 
     async def reset(self, seed: int) -> WorldSnapshot:
@@ -201,6 +216,7 @@ class LockStepWorld:
             self._seed = int(seed)
             self._slot, self._sim_time = int(slot), float(sim_time)
             self._outcome = _outcome_pair(outcome)
+            self._stale_commands = 0
             self._pending.clear()
             self._closing_slot = None
             self._scan_cache.clear()
@@ -222,13 +238,16 @@ class LockStepWorld:
             if cached is not None:
                 return cached
 
-            def _scan() -> tuple[np.ndarray, tuple[float, float, float] | None]:
+            def _scan() -> tuple[Any, ...]:
                 pts = np.ascontiguousarray(world.scan(role), dtype=np.float32)
                 goal = tuple(float(v) for v in world.goal_vector()) if role == "front" else None
-                return pts, goal  # type: ignore[return-value]
+                position = getattr(world, "position_xy", None)
+                return pts, goal, (position(role) if position is not None else None)
 
-            points, goal = await self._run(_scan)
-            result = ScanResult(slot=slot, sim_time_s=self._sim_time, points=points, goal=goal)
+            points, goal, position = await self._run(_scan)
+            result = ScanResult(
+                slot=slot, sim_time_s=self._sim_time, points=points, goal=goal, position_xy=position
+            )
             self._scan_cache = {k: v for k, v in self._scan_cache.items() if k[1] == slot}
             self._scan_cache[key] = result
             return result
@@ -334,17 +353,20 @@ class LockStepWorld:
             self._closing_slot = slot
             scan_time = self._sim_time
 
-            def _step() -> tuple[int, float, Any]:
+            def _step() -> tuple[int, float, Any, int]:
                 for role, d in drives.items():
-                    world.set_command(role, d.linear, d.angular, scan_time + d.apply_delay_s)
+                    apply_at = command_apply_time(scan_time, d.apply_delay_s)
+                    world.set_command(role, d.linear, d.angular, apply_at, slot=slot)
                 world.step_slot()
-                return world.slot, world.sim_time, world.outcome()
+                stale = sum(world.stale_commands.values())
+                return world.slot, world.sim_time, world.outcome(), stale
 
             try:
-                new_slot, sim_time, outcome = await self._run(_step)
+                new_slot, sim_time, outcome, stale = await self._run(_step)
             finally:
                 self._closing_slot = None
             self._slot, self._sim_time = int(new_slot), float(sim_time)
+            self._stale_commands = int(stale)
             self._outcome = _outcome_pair(outcome)
             self.slots_stepped += 1
             if self._outcome is not None:

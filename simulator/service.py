@@ -82,6 +82,8 @@ class WorldServicer(world_pb2_grpc.WorldServicer):
             reply.goal.CopyFrom(
                 common_pb2.GoalVector(distance_m=d, bearing_rad=b, heading_error_rad=h)
             )
+        if result.position_xy is not None:
+            reply.position.x_m, reply.position.y_m = result.position_xy
         return reply
 
     async def _drive(self, request: world_pb2.DriveRequest) -> world_pb2.WorldStatus:

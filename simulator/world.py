@@ -4,6 +4,10 @@ Physics truth for everything else in ugvedge: two Jackal-class UGVs (simulator/r
 4 kg cargo box between their hinged plates, held **only by contact and friction**, 7 cm above the
 floor; the warehouse comes from simulator/layout.py. Commands take effect at their apply time,
 rounded up to the 240 Hz physics step, inside the 0.1 s slot; until then the previous one holds.
+Every command carries the slot it answers: one for an older slot than the command already in
+force is discarded and counted (``stale_commands``), as a robot driver drops a command older than
+the one it runs. Commands are ordered by apply time, so without this a slot-t command held
+longer on the uplink than slot t + 1's (T_up(t) > slot + T_up(t + 1)) would override the newer.
 
 Clamp. The box is lifted: its weight (39 N) hangs on the two plate contacts by friction (pad
 mu = 0.7), so the rear UGV must keep pushing (about 28 N of clamp force at least). At reset a
@@ -130,6 +134,10 @@ class _Command:
     apply_at: float
     linear: float
     angular: float
+    slot: int  # the slot the command answers
+
+
+RESET_COMMAND_SLOT = -1  # the commands in force after reset answer no slot
 
 
 class WarehouseWorld:
@@ -160,7 +168,12 @@ class WarehouseWorld:
         self._bodies: dict[str, int] = {}
         self._drives: dict[str, DiffDrive] = {}
         self._active: dict[str, tuple[float, float]] = {}
+        self._active_slot: dict[str, int] = {}  # the slot the command in force answers
         self._pending: dict[str, list[_Command]] = {}
+        # commands discarded for answering an older slot than the one in force: this episode's
+        # per role, and all episodes' total
+        self.stale_commands: dict[str, int] = dict.fromkeys(ROLES, 0)
+        self.stale_commands_total = 0
         self._outcome: Outcome | None = None
         self._collided = False
         self._plate_force_mean: dict[str, float] = {}
@@ -205,7 +218,9 @@ class WarehouseWorld:
             info = p.getJointInfo(self._bodies[role], LIDAR_LINK, physicsClientId=c)
             self._lidar_offset[role] = np.asarray(info[14], dtype=np.float64)
         self._active = {"front": (0.0, 0.0), "rear": (sim.clamp_preload_mps, 0.0)}
+        self._active_slot = dict.fromkeys(ROLES, RESET_COMMAND_SLOT)
         self._pending = {role: [] for role in ROLES}
+        self.stale_commands = dict.fromkeys(ROLES, 0)
         self._settle()
         self._box_nominal_z = p.getBasePositionAndOrientation(self._box, physicsClientId=c)[0][2]
         self.slot = 0
@@ -229,21 +244,41 @@ class WarehouseWorld:
 
     # ----------------------------------------------------------------- commands and time
     def set_command(
-        self, role: str, linear: float, angular: float, apply_at_sim_time: float
-    ) -> None:
-        """Queue (linear m/s, angular rad/s) for ``role`` from ``apply_at_sim_time`` on.
+        self,
+        role: str,
+        linear: float,
+        angular: float,
+        apply_at_sim_time: float,
+        *,
+        slot: int | None = None,
+    ) -> bool:
+        """Queue (linear m/s, angular rad/s) for ``role`` from ``apply_at_sim_time`` on, as the
+        answer to ``slot`` (default: the current slot, the one the next ``step_slot`` runs).
 
         Values are clipped to the hardware limits; a time already past applies at the next step.
+        A command for an older slot than the one in force is discarded and counted in
+        ``stale_commands``, now or when its apply time comes (a newer command may take effect
+        first); a command for the same slot as the one in force replaces it. Returns False if
+        the command was discarded at once.
         """
         self._check_role(role)
         vals = (float(linear), float(angular), float(apply_at_sim_time))
         if not all(math.isfinite(v) for v in vals):
             raise ValueError(f"command values must be finite, got {vals}")
+        answers = self.slot if slot is None else int(slot)
+        if answers < self._active_slot[role]:
+            self._count_stale(role)
+            return False
         lin = max(-self.sim.hw_v_max_mps, min(self.sim.hw_v_max_mps, vals[0]))
         ang = max(-self.sim.hw_w_max_radps, min(self.sim.hw_w_max_radps, vals[1]))
         queue = self._pending[role]
-        queue.append(_Command(vals[2], lin, ang))
+        queue.append(_Command(vals[2], lin, ang, answers))
         queue.sort(key=lambda cmd: cmd.apply_at)  # stable: equal times keep arrival order
+        return True
+
+    def _count_stale(self, role: str) -> None:
+        self.stale_commands[role] += 1
+        self.stale_commands_total += 1
 
     def step_slot(self) -> None:
         """Advance one control slot: 24 physics steps, pending commands applied on their step."""
@@ -261,7 +296,11 @@ class WarehouseWorld:
                 queue = self._pending[role]
                 while queue and queue[0].apply_at <= t + 1e-9:
                     cmd = queue.pop(0)
+                    if cmd.slot < self._active_slot[role]:
+                        self._count_stale(role)  # a newer slot's command took effect first
+                        continue
                     self._active[role] = (cmd.linear, cmd.angular)
+                    self._active_slot[role] = cmd.slot
                 lin, ang = self._active[role]
                 self._drives[role].apply(lin, ang)
             p.stepSimulation(physicsClientId=c)
@@ -323,6 +362,13 @@ class WarehouseWorld:
         pts = self._lidar.scan(pos, quat, exclude_bodies={self._bodies[role]})
         # the mount is a fixed joint without rotation: sensor frame = base frame shifted
         return (pts + self._lidar_offset[role].astype(np.float32)).astype(np.float32, copy=False)
+
+    def position_xy(self, role: str) -> tuple[float, float]:
+        """``role``'s true planar position (world frame): what the channel emulator needs for
+        its distance to the access point, cheaper than a whole ``state()``."""
+        self._check_role(role)
+        pos, _ = p.getBasePositionAndOrientation(self._bodies[role], physicsClientId=self.client_id)
+        return float(pos[0]), float(pos[1])
 
     def goal_vector(self) -> tuple[float, float, float]:
         """The front UGV's navigation goal vector, from its localization on its planned route:

@@ -298,7 +298,7 @@ class KSelectEnv(_PairEnv):
         )
         job = self.pair.edge_slot(fr, self.policies, self._commands_only)
         outcome = self.pair.apply(fr, job.commands)
-        self.pair.set_k(*next_k)
+        self.pair.set_k(*self.pair.k_after(fr, next_k))
         st = self.pair.world.state()
         rw = self.settings.reward
         info: dict[str, Any] = {"k": {"front": next_k[0], "rear": next_k[1]}}

@@ -34,7 +34,7 @@ def _init(spec: EvalSpec) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from edge_service.strategies import parse_strategy
+    from edge_service.strategies import strategy_from_settings
     from training.pair_loop import InProcessPair, untrained_pair
 
     settings = Settings.model_validate_json(spec.settings_json)
@@ -43,14 +43,7 @@ def _init(spec: EvalSpec) -> None:
         pair = untrained_pair(settings, **kw)
     else:
         pair = InProcessPair.from_artifacts(settings, models_dir=spec.models_dir, **kw)
-    c = settings.codec
-    strategy = parse_strategy(
-        spec.strategy,
-        k_min=c.k_min,
-        k_max=c.k_max,
-        seed=settings.edge.strategy_seed,
-        greedy_threshold_db=settings.edge.greedy_threshold_db,
-    )
+    strategy = strategy_from_settings(spec.strategy, settings)
     policies = None
     if spec.controller == "policies" or strategy.needs_pi3:
         policies = load_policy_set(settings, spec.models_dir, spec.policy_paths, strategy.needs_pi3)

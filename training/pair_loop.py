@@ -5,9 +5,9 @@ One slot, exactly as the distributed run does it (DESIGN.md sections 3, 5, 6, 7)
 1. each UGV scans (``WarehouseWorld.scan``) and encodes (``OnboardEncoder``, the UGV client's
    class) to x in [0, 1]^128;
 2. LSA-encodes x with this slot's k and builds a real ``UplinkFrame`` through the UGV client's
-   own ``OnboardStack`` (``latent`` + ``frame``, what the UGV's ``step`` runs; a 32-char
-   placeholder session token, the front UGV's goal vector from its route tracker, the
-   episode's layout seed);
+   own ``OnboardStack`` (``latent`` + ``frame``, what the UGV's ``step`` runs: the front UGV's
+   goal vector from its route tracker; the episode's layout seed and the UGV's true position
+   as emulator bookkeeping; the session binding is per stream, not per frame);
 3. the frame's serialized size (``frame_bits``) and the pair's ``ShannonChannel`` gain for
    (pair, episode seed, role, slot) give T_up, as the proxy stamps it;
 4. the edge side decodes the frame (``decode_frame_latent``, ``frame_goal``) and either runs the
@@ -16,9 +16,13 @@ One slot, exactly as the distributed run does it (DESIGN.md sections 3, 5, 6, 7)
 5. commands take effect at scan_time + T_up in sim time (``world.set_command``), then the world
    advances one slot. The strategy's k is used for the NEXT slot's frames, as the edge answers.
 
-A lost frame (``channel.loss_prob``) makes the edge reuse that role's last decompressed latent
-(the codec mean before any frame), as the pair coordinator does; its command is still applied at
-scan time + T_up. The channel realization is keyed by the episode's layout seed too
+A frame the uplink drops (``channel.loss_prob``, or an outage: T_up beyond
+``service.proxy_max_hold_s``) is filled in by ``ugvedge.slot_rules``, the rules the pair
+coordinator runs: that role's newest decompressed latent, last stamped gain and the last goal
+received, its command taking effect at the largest T_up of the slot's present frames; a slot
+that lost both frames is never answered and both UGVs fail safe (zero velocity at once, k kept).
+Each episode starts with nothing to reuse and the strategy's initial k. The channel realization
+is keyed by the episode's layout seed too
 (``ugvedge.channel.episode_channel``: channel seed = ``channel.seed * 1_000_003 + layout seed``),
 so episodes do not all share one gain sequence; the distributed proxy runs the same function on
 the ``episode_seed`` every frame carries, so both see the same channel every episode.
@@ -29,7 +33,6 @@ g(t) predicts g(t + 1); the distributed proxy knows only N = 1.
 
 from __future__ import annotations
 
-import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -42,37 +45,47 @@ from simulator.quiet import import_pybullet_quietly, quiet_stdout
 from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import ROLES, Settings
-from ugvedge.frames import (
-    SESSION_TOKEN_CHARS,
-    decode_frame_latent,
-    frame_bits,
-    frame_goal,
-)
+from ugvedge.frames import decode_frame_latent, frame_bits, frame_goal
 from ugvedge.observation import control_observation, k_observation
+from ugvedge.slot_rules import (
+    FAILSAFE_COMMAND,
+    FAILSAFE_DELAY_S,
+    EdgeMemory,
+    Received,
+    command_apply_time,
+    k_after_slot,
+    observed_gain_db,
+    slot_view,
+    uplink_drop,
+)
 
 import_pybullet_quietly()
 from simulator.world import Outcome, PrivilegedState, WarehouseWorld  # noqa: E402
 
-PLACEHOLDER_TOKEN = "t" * SESSION_TOKEN_CHARS  # same length as a real session token
 RAW_SCAN_BITS = 20_000 * 3 * 32  # DESIGN.md section 5: compression ratio denominator
 
 
 @dataclass
 class SlotFrames:
-    """What the edge has for one slot, plus the privileged state at scan time (rewards only)."""
+    """What the edge has for one slot (a dropped frame's role filled in by
+    ``ugvedge.slot_rules``), what the channel did to each frame, and the privileged state at
+    scan time (rewards only)."""
 
     slot: int
     scan_time_s: float
     k: dict[str, int]
     x: dict[str, np.ndarray]  # the UGVs' own latents (before LSA)
-    x_tilde: dict[str, np.ndarray]  # decompressed at the edge
-    goal: tuple[float, float, float]
-    gain_db: dict[str, float]
-    t_up_s: dict[str, float]
+    x_tilde: dict[str, np.ndarray]  # at the edge: decompressed, or reused for a dropped frame
+    goal: tuple[float, float, float]  # at the edge: a dropped front frame's is the last received
+    gain_db: dict[str, float | None]  # at the edge: a dropped frame's role's last stamped gain
+    t_up_s: dict[str, float]  # each frame's T_up on the air, dropped ones too (the r3 cost)
     bits: dict[str, int]
-    lost: dict[str, bool]
+    lost: dict[str, bool]  # the uplink dropped the frame (loss or outage)
     state: PrivilegedState
     scans: dict[str, np.ndarray] | None = None  # raw scans, kept only when not encoded
+    channel_gain_db: dict[str, float] = field(default_factory=dict)  # g(t) drawn per frame
+    apply_delay_s: dict[str, float] = field(default_factory=dict)  # T_up each downlink reports
+    answered: bool = True  # False: no frame reached the edge, both UGVs fail safe
 
     def control_obs(self, settings: Settings) -> np.ndarray:
         return control_observation(
@@ -83,8 +96,8 @@ class SlotFrames:
         return k_observation(
             self.x_tilde["front"],
             self.x_tilde["rear"],
-            self.gain_db["front"],
-            self.gain_db["rear"],
+            observed_gain_db(self.gain_db["front"]),
+            observed_gain_db(self.gain_db["rear"]),
             settings.channel,
         )
 
@@ -105,7 +118,12 @@ class EpisodeStats:
     paper_bits_per_slot: float  # n_b * (k_f + k_r)
     final_box_to_zone_m: float
     wall_s: float
+    # mean over the episode's slots of the paper's r3 (training.rewards.k_reward: this slot's
+    # frames' max T_up and the box-to-zone distance after its commands ran), without terminal
+    # bonuses or shaping: the per-episode figure the frontier compares strategies on
+    r3_per_step: float
     k_trace: dict[str, list[int]] = field(default_factory=dict)
+    stale_commands: int = 0  # commands the world discarded: older slot than the one in force
 
     def summary(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -145,7 +163,7 @@ class InProcessPair:
             self.world = WarehouseWorld(sim)
         self.seed: int | None = None
         self._k = dict.fromkeys(ROLES, settings.codec.k_initial)
-        self._last_latent: dict[str, np.ndarray] = {}
+        self.edge_memory = EdgeMemory()  # what the edge reuses for dropped frames, per episode
 
     @property
     def codecs(self) -> dict[str, LsaCodec | PrefixCodec]:
@@ -160,6 +178,8 @@ class InProcessPair:
             r: OnboardStack(r, self.encoders[r], codecs[r], dtype=self.settings.codec.dtype)
             for r in ROLES
         }
+        # the latent the edge uses for a role before its first frame (the coordinator's priors)
+        self.priors = {r: np.asarray(codecs[r].mean, dtype=np.float32) for r in ROLES}
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -223,7 +243,7 @@ class InProcessPair:
         ki = self.settings.codec.k_initial if k_initial is None else k_initial
         kf, kr = (ki, ki) if isinstance(ki, int | np.integer) else ki
         self.set_k(int(kf), int(kr))
-        self._last_latent = {r: self.codecs[r].mean.astype(np.float32) for r in ROLES}
+        self.edge_memory.clear()
         return self.sense(encode=encode, scan=scan)
 
     def gain_db(self, role: str, slot: int, position_xy: tuple[float, float]) -> float:
@@ -269,73 +289,85 @@ class InProcessPair:
         if episode_seed is None:
             episode_seed = self.seed if self.seed is not None else 0
         x: dict[str, Any] = {}
-        xt: dict[str, Any] = {}
         gains: dict[str, float] = {}
         tups: dict[str, float] = {}
         bits: dict[str, int] = {}
         lost: dict[str, bool] = {}
-        goal_seen = tuple(float(v) for v in goal)
+        arrived: dict[str, Received] = {}  # the frames that reach the edge, as it decodes them
+        max_hold_s = self.settings.service.proxy_max_hold_s
         for role in ROLES:
             stack = self.stacks[role]
             codec = stack.codec
             # encode=False: frame the codec mean instead; a frame's size depends on k alone, so
             # T_up and the physics are those of the encoded run
             x[role] = stack.latent(scans[role]) if encode else None
-            frame = stack.frame(
-                x[role] if encode else codec.mean.astype(np.float32),
-                k=k[role],
-                token=PLACEHOLDER_TOKEN,
-                pair_id=self.pair_id,
-                slot=slot,
-                goal=goal,
-                scan_time_s=scan_time,
-                episode_seed=episode_seed,
-            )
-            bits[role] = frame_bits(frame)
             if position_xy is not None:
                 pos = position_xy[role]
             else:
                 assert st is not None
                 robot = st.robot(role)
                 pos = (robot.x, robot.y)
+            frame = stack.frame(
+                x[role] if encode else codec.mean.astype(np.float32),
+                k=k[role],
+                slot=slot,
+                goal=goal,
+                episode_seed=episode_seed,
+                position_xy=pos,
+            )
+            bits[role] = frame_bits(frame)
             gains[role] = self.gain_db(role, slot, pos)
             tups[role] = self.channel.t_up_s(bits[role], gains[role])
-            lost[role] = self.channel.lost(role, slot)
-            if not encode:
-                xt[role] = None
-            elif lost[role]:
-                xt[role] = self._last_latent[role]
-            else:
-                xt[role] = decode_frame_latent(frame, codec, cs.k_min, cs.k_max)
-                self._last_latent[role] = xt[role]
-                if role == "front":
-                    got = frame_goal(frame)
-                    assert got is not None
-                    goal_seen = got
+            drop = uplink_drop(self.channel.lost(role, slot), tups[role], max_hold_s)
+            lost[role] = drop is not None
+            if not lost[role]:
+                latent = (
+                    decode_frame_latent(frame, codec, stack.dtype, cs.k_min, cs.k_max)
+                    if encode
+                    else None
+                )
+                arrived[role] = Received(latent, frame_goal(frame, role), gains[role], tups[role])
+        # the edge's view: what stands in for a dropped frame is ugvedge.slot_rules, as at the
+        # pair coordinator, which remembers each frame as it arrives
+        view = slot_view(arrived, self.edge_memory, self.priors)
+        for role, f in arrived.items():
+            self.edge_memory.remember(role, f)
+        delays = view.t_up_s if view.answered else dict.fromkeys(ROLES, FAILSAFE_DELAY_S)
         return SlotFrames(
             slot=slot,
             scan_time_s=scan_time,
             k=dict(k),
             x=x,
-            x_tilde=xt,
-            goal=goal_seen,  # type: ignore[arg-type]
-            gain_db=gains,
+            x_tilde=view.latent if encode else dict.fromkeys(ROLES),  # type: ignore[arg-type]
+            goal=view.goal,
+            gain_db=view.gain_db,
             t_up_s=tups,
             bits=bits,
             lost=lost,
             state=st,  # type: ignore[arg-type]
             scans=scans if (scans and not encode) else None,
+            channel_gain_db=gains,
+            apply_delay_s=dict(delays),
+            answered=view.answered,
         )
 
     def apply(self, frames: SlotFrames, commands: dict[str, tuple[float, float]]) -> Outcome | None:
-        """Commands take effect at scan time + T_up (sim time); advance one slot (step 5)."""
+        """Each role's command takes effect at scan time + the T_up its downlink reports (sim
+        time), tagged with the slot it answers; advance one slot (step 5). A slot the edge never
+        answered (both frames dropped) gets no ``commands``: both UGVs fail safe instead
+        (``ugvedge.slot_rules``, rule 3)."""
         for role in ROLES:
-            lin, ang = commands[role]
-            t_up = frames.t_up_s[role]
-            apply_at = frames.scan_time_s + (t_up if math.isfinite(t_up) else 1e9)
-            self.world.set_command(role, lin, ang, apply_at)
+            lin, ang = commands[role] if frames.answered else FAILSAFE_COMMAND
+            apply_at = command_apply_time(frames.scan_time_s, frames.apply_delay_s[role])
+            self.world.set_command(role, lin, ang, apply_at, slot=frames.slot)
         self.world.step_slot()
         return self.world.outcome()
+
+    def k_after(self, frames: SlotFrames, next_k: tuple[int, int]) -> tuple[int, int]:
+        """The (front, rear) k of the slot after ``frames``: the edge's ``next_k`` if it answered
+        the slot, else the slot's own k (``ugvedge.slot_rules.k_after_slot``)."""
+        sent = (frames.k["front"], frames.k["rear"])
+        return k_after_slot(sent, next_k if frames.answered else None)
 
     # ------------------------------------------------------------------ the edge's side
     def edge_slot(self, frames: SlotFrames, policies: Any, strategy: Any) -> Any:
@@ -351,7 +383,7 @@ class InProcessPair:
             x_rear=frames.x_tilde["rear"],
             goal=frames.goal,
             gains_db=(frames.gain_db["front"], frames.gain_db["rear"]),
-            t_up_s=dict(frames.t_up_s),
+            t_up_s=dict(frames.apply_delay_s),
             present=tuple(r for r in ROLES if not frames.lost[r]),
             strategy=strategy,
             path="in_process",
@@ -361,11 +393,11 @@ class InProcessPair:
         return job
 
     def expert_commands(self, frames: SlotFrames, expert: Any) -> dict[str, tuple[float, float]]:
-        """The privileged expert's commands, each role's computed for its own T_up delay."""
+        """The privileged expert's commands, each role's computed for the delay after which it
+        takes effect (the T_up its downlink reports)."""
         out: dict[str, tuple[float, float]] = {}
         for role in ROLES:
-            t_up = frames.t_up_s[role]
-            delay = t_up if math.isfinite(t_up) else 1.0
+            delay = frames.apply_delay_s[role]
             out[role] = expert.act(frames.state, delay_s=delay)[role]
         return out
 
@@ -399,6 +431,7 @@ class InProcessPair:
                 f"controller must be 'policies' (with policies) or 'expert', got {controller!r}"
             )
         from edge_service.strategies import initial_k
+        from training.rewards import k_reward
 
         t0 = time.perf_counter()
         frames = self.reset(
@@ -410,6 +443,7 @@ class InProcessPair:
         ks: dict[str, list[int]] = {r: [] for r in ROLES}
         tups: list[float] = []
         bits: list[int] = []
+        r3s: list[float] = []
         outcome = None
         while outcome is None:
             for r in ROLES:
@@ -430,10 +464,14 @@ class InProcessPair:
                     self.expert_commands(frames, expert) if expert is not None else job.commands
                 )
                 next_k = job.next_k
+            sent_t_up = (frames.t_up_s["front"], frames.t_up_s["rear"])
             outcome = self.apply(frames, commands)
-            self.set_k(*next_k)
+            self.set_k(*self.k_after(frames, next_k))
             if outcome is None:
                 frames = self.sense(encode=encode, scan=encode)
+            # this slot's r3: its frames' T_up, the box after its commands ran (next scan time)
+            after = frames.state if outcome is None else self.world.state()
+            r3s.append(k_reward(after, sent_t_up, self.settings.reward, self.sim)[0])
         final = self.world.state()
         dtype_bits = 32 if self.settings.codec.dtype == "float32" else 16
         return EpisodeStats(
@@ -449,7 +487,9 @@ class InProcessPair:
             paper_bits_per_slot=float(dtype_bits * (np.mean(ks["front"]) + np.mean(ks["rear"]))),
             final_box_to_zone_m=round(final.box_to_zone_m, 3),
             wall_s=round(time.perf_counter() - t0, 3),
+            r3_per_step=float(np.mean(r3s)),
             k_trace=ks if record_k else {},
+            stale_commands=sum(self.world.stale_commands.values()),
         )
 
 

@@ -466,7 +466,7 @@ def relabel_scans(pair: Any, settings: Settings, path: Path) -> dict[str, np.nda
     from ugvedge.channel import ShannonChannel, episode_channel
 
     seed = int(data["world_seed"])
-    pair._last_latent = {r: pair.codecs[r].mean.astype(np.float32) for r in ROLES}
+    pair.edge_memory.clear()  # a new episode: the edge has nothing to reuse yet
     # the channel and the frames' episode seed of the recorded episode, as reset(seed) sets them
     pair.channel = ShannonChannel(episode_channel(settings.channel, seed), pair.pair_id)
     obs = []

@@ -2,7 +2,9 @@
 
 Per slot: wait for slot t -> scan -> PointNet++ latent -> LSA with the current k -> UplinkFrame
 -> the downlink answering t -> drive with apply_delay = the stamped T_up it echoes; its next_k is
-the k of slot t + 1. Every frame carries the episode's layout seed (``episode_seed``), which both
+the k of slot t + 1. Slot 0 of every episode uses ``JoinReply.initial_k`` (the pair's strategy's
+initial k); a rejoin mid-episode keeps the k of the last downlink (ugvedge.slot_rules, rule 5).
+Every frame carries the episode's layout seed (``episode_seed``), which both
 UGVs read from the world's status with the slot (the front sets it with Reset; the rear learns a
 new episode, and its seed, from World.Status), so the proxy keys its channel by the episode.
 
@@ -85,6 +87,8 @@ class UgvClient:
         self.role = robot.role
         self.stats = ClientStats()
         self.k = settings.codec.k_initial
+        self.episode_k = settings.codec.k_initial  # slot 0's k of every episode (JoinReply)
+        self._k_episode: int | None = None  # the world episode ``k`` belongs to
         self._next_episode = 0
         self._pending_report: SlotInfo | None = None
         self._episode_active = False
@@ -99,7 +103,7 @@ class UgvClient:
                     if not self.link.connected:
                         reply = await self.link.connect()
                         self.stats.joins += 1
-                        self.k = self._valid_k(reply.initial_k, self.k)
+                        self.episode_k = self._valid_k(reply.initial_k, self.episode_k)
                     backoff = svc.ugv_backoff_initial_s
                     await self._loop()
                     return self.stats
@@ -149,6 +153,8 @@ class UgvClient:
                     self._episode_active = False
                     self._pending_report = info
                 continue
+            if info.episode != self._k_episode:  # a new episode: its slot 0 at the initial k
+                self._k_episode, self.k = info.episode, self.episode_k
             await self._slot(info, svc.ugv_downlink_deadline_s)
 
     async def _slot(self, info: SlotInfo, deadline_s: float) -> None:
@@ -159,12 +165,10 @@ class UgvClient:
             self.stack.step,
             scan.points,
             k=self.k,
-            token=self.link.token,
-            pair_id=self.link.pair_id,
             slot=info.slot,
             goal=scan.goal,
-            scan_time_s=scan.scan_time_s,
             episode_seed=info.seed,  # the world's (WorldStatus) seed: the front's and the rear's
+            position_xy=scan.position_xy,
         )
         t2 = time.perf_counter()
         await self.link.send(step.frame)

@@ -1,6 +1,7 @@
 """The UGV's side of the EdgeOffload contract, through the proxy (the wireless uplink).
 
-``EdgeLink`` joins the session, opens the Control stream and turns the downlink stream into
+``EdgeLink`` joins the session, opens the Control stream bound to it (``StreamBinding`` as the
+stream's metadata) and turns the downlink stream into
 "the answer to my slot t": the edge sends every role a downlink for every processed slot, so the
 answer is the first downlink whose slot is >= t (older ones are stale and skipped). Any way the
 link can fail (Join refused or unreachable, stream ended or broken, no answer in time) surfaces as
@@ -108,7 +109,10 @@ class EdgeLink:
         self.token = reply.session_token
         self.join_reply = reply
         self._inbox = asyncio.Queue()
-        self._call = self._stub.Control()
+        # the session is bound once, in the stream's metadata; frames carry only what changes
+        self._call = self._stub.Control(
+            metadata=self.stack.binding(self.token, self.pair_id).metadata()
+        )
         self._reader = asyncio.create_task(self._read(self._call, self._inbox))
         log.info(
             "%s/%s joined via %s: codec %s@%s, k0=%d, strategy %s",

@@ -20,7 +20,7 @@ import numpy as np
 from ugv_client.encoder import OnboardEncoder
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import ROLES, Settings
-from ugvedge.frames import build_uplink_frame
+from ugvedge.frames import StreamBinding, build_uplink_frame
 from ugvedge.v1 import edge_pb2
 
 log = logging.getLogger(__name__)
@@ -108,33 +108,39 @@ class OnboardStack:
         """Raw scan (N, 3) -> x (latent_dim,) float32."""
         return self.encoder.encode(points)
 
+    def binding(self, token: str, pair_id: str) -> StreamBinding:
+        """The session fields this UGV's Control stream is bound with (its metadata)."""
+        return StreamBinding(
+            token=token,
+            pair_id=pair_id,
+            role=self.role,
+            codec_id=self.codec.codec_id,
+            codec_version=self.codec.version,
+            dtype=self.dtype,
+        )
+
     def frame(
         self,
         latent: np.ndarray,
         *,
         k: int,
-        token: str,
-        pair_id: str,
         slot: int,
         goal: Sequence[float] | None,
-        scan_time_s: float,
         episode_seed: int,
+        position_xy: Sequence[float] | None = None,
     ) -> edge_pb2.UplinkFrame:
         """x -> its first k LSA coefficients -> the slot's UplinkFrame (no channel stamp);
-        ``episode_seed`` is the world's layout seed of the episode the scan belongs to."""
+        ``episode_seed`` is the world's layout seed of the episode the scan belongs to,
+        ``position_xy`` the UGV's true position (emulator bookkeeping, rayleigh mode)."""
         z = self.codec.encode(latent, int(k))
         return build_uplink_frame(
-            token=token,
-            pair_id=pair_id,
             role=self.role,
             slot=slot,
             latent_z=z,
-            k=int(k),
-            codec=self.codec,
             dtype=self.dtype,
             goal=goal if self.role == "front" else None,
-            scan_time_s=scan_time_s,
             episode_seed=episode_seed,
+            position_xy=position_xy,
         )
 
     def step(
@@ -142,26 +148,17 @@ class OnboardStack:
         points: np.ndarray,
         *,
         k: int,
-        token: str,
-        pair_id: str,
         slot: int,
         goal: Sequence[float] | None,
-        scan_time_s: float,
         episode_seed: int,
+        position_xy: Sequence[float] | None = None,
     ) -> OnboardStep:
         """The whole on-board slot: encode the scan and build the frame with ``k`` components."""
         t0 = time.perf_counter()
         x = self.latent(points)
         t1 = time.perf_counter()
         frame = self.frame(
-            x,
-            k=k,
-            token=token,
-            pair_id=pair_id,
-            slot=slot,
-            goal=goal,
-            scan_time_s=scan_time_s,
-            episode_seed=episode_seed,
+            x, k=k, slot=slot, goal=goal, episode_seed=episode_seed, position_xy=position_xy
         )
         t2 = time.perf_counter()
         return OnboardStep(frame=frame, latent=x, encode_s=t1 - t0, compress_s=t2 - t1)

@@ -104,7 +104,7 @@ async def _replay_pair(
     import grpc
 
     from ugvedge import __version__
-    from ugvedge.frames import build_uplink_frame, role_to_proto
+    from ugvedge.frames import StreamBinding, build_uplink_frame, role_to_proto
     from ugvedge.v1 import edge_pb2
 
     roles = ("front", "rear")
@@ -131,7 +131,19 @@ async def _replay_pair(
             res.join_failures += 1
             return
     k = {r: int(joins[r].initial_k) for r in roles}
-    calls = {r: stub.Control() for r in roles}
+    calls = {
+        r: stub.Control(
+            metadata=StreamBinding(
+                token=joins[r].session_token,
+                pair_id=pair_id,
+                role=r,
+                codec_id=codecs[r].codec_id,
+                codec_version=codecs[r].version,
+                dtype=spec.dtype,
+            ).metadata()
+        )
+        for r in roles
+    }
     sent_at: dict[tuple[str, int], float] = {}
 
     async def reader(role: str) -> None:
@@ -167,16 +179,11 @@ async def _replay_pair(
             for r in roles:
                 x = trace.front[i] if r == "front" else trace.rear[i]
                 frame = build_uplink_frame(
-                    token=joins[r].session_token,
-                    pair_id=pair_id,
                     role=r,
                     slot=slot,
                     latent_z=codecs[r].encode(x, k[r]),
-                    k=k[r],
-                    codec=codecs[r],
                     dtype=spec.dtype,
                     goal=tuple(float(v) for v in trace.goal[i]) if r == "front" else None,
-                    scan_time_s=slot / spec.rate_hz,
                     episode_seed=0,  # no episode: the proxy's channel for layout seed 0
                 )
                 sent_at[(r, slot)] = time.perf_counter()

@@ -59,6 +59,9 @@ class RobotScan:
     points: np.ndarray  # (N, 3) float32, robot frame
     goal: tuple[float, float, float] | None  # front UGV only
     scan_time_s: float
+    # The robot's true position, where the robot knows it (the simulator does): emulator
+    # bookkeeping for the proxy's rayleigh channel, never a policy's observation.
+    position_xy: tuple[float, float] | None = None
 
 
 class RobotError(RuntimeError):
@@ -168,13 +171,14 @@ class SimRobot:
         if self.scan_source == "shm":
             lidar = await self._shm_lidar()
             points = await asyncio.to_thread(lidar.scan)
-            goal = None
+            goal = position = None
             if self.role == "front":  # the goal vector is the localization's, via the world
-                goal = (await self._call(self.world.scan(self.role, self._slot))).goal
+                ws = await self._call(self.world.scan(self.role, self._slot))
+                goal, position = ws.goal, ws.position_xy
             sim_time = self.current.sim_time_s if self.current else 0.0
-            return RobotScan(points, goal, sim_time)
+            return RobotScan(points, goal, sim_time, position)
         ws = await self._call(self.world.scan(self.role, self._slot))
-        return RobotScan(ws.points, ws.goal, ws.sim_time_s)
+        return RobotScan(ws.points, ws.goal, ws.sim_time_s, ws.position_xy)
 
     async def drive(self, command: Command, apply_delay_s: float) -> None:
         if self._slot < 0 or self._driven:

@@ -133,15 +133,64 @@ class SeedSettings(BaseModel):
 
 
 class ChannelSettings(BaseModel):
-    """Uplink model r = B log2(1 + p g / N0), T_up = bits / r (DESIGN.md section 6)."""
+    """Uplink model r = B log2(1 + p g / N0), T_up = bits / r, and the gain g(t) it runs on
+    (DESIGN.md section 6; the modes and the rayleigh calibration: docs/CHANNEL.md)."""
 
-    mode: Literal["levels", "rayleigh"] = "levels"
+    mode: Literal["markov", "levels", "rayleigh"] = Field(
+        "markov",
+        description="gain model. markov (default): the paper's levels as states of a Markov "
+        "channel, so g(t) predicts g(t + 1), the slot in which pi3's k (picked from g(t)) is "
+        "used; levels: the paper's literal i.i.d. draw per slot, for comparison; rayleigh: path "
+        "loss from the UGV's position + correlated shadowing + Rayleigh fading",
+    )
     bandwidth_hz: float = Field(200e3, gt=0, description="B per UGV")
     power_w: float = Field(0.1, gt=0, description="transmit power p")
     noise_w: float = Field(1e-3, gt=0, description="noise power N0")
-    levels_db: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
-    alpha: float = Field(3.0, description="path-loss exponent (rayleigh mode)")
-    access_point_xy: tuple[float, float] = (0.0, 0.0)
+    levels_db: tuple[float, ...] = Field(
+        (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0),
+        description="the paper's gain levels (levels mode: drawn uniformly; markov mode: the "
+        "chain's states, sorted); their range also normalizes g in pi3's state s3",
+    )
+    stay_prob: float = Field(
+        0.9,
+        ge=0.0,
+        lt=1.0,
+        description="markov mode: probability of keeping the level in a slot (else one level up "
+        "or down, (1 - p) / 2 each). 0.9: mean dwell 1 / (1 - p) = 10 slots = 1 s on an inner "
+        "level, so the gain pi3 sees in slot t is the gain of slot t + 1 in 9 slots of 10",
+    )
+    alpha: float = Field(
+        3.0,
+        description="rayleigh mode: path-loss exponent; 3 (DESIGN.md) is the usual indoor "
+        "figure with obstructions between 2 (free space) and 4",
+    )
+    access_point_xy: tuple[float, float] = Field(
+        (10.3, 7.8),
+        description="rayleigh mode: access point (world metres). Halls span (0, 0)..(Lx, Ly) "
+        "with median (Lx, Ly) = (20.6, 15.5) m over seeds 0-999 and 200000-200999 "
+        "(simulator/layout.py), so (10.3, 7.8) is the centre of the typical floor, where a "
+        "warehouse AP would hang",
+    )
+    reference_distance_m: float = Field(
+        7.6,
+        gt=0,
+        description="rayleigh mode: d_ref, where the path-loss part is 0 dB. Calibrated so that "
+        "the median gain over the floor UGVs drive on is ~0 dB, the middle of levels_db: "
+        "`ugvedge channel calibrate` (docs/CHANNEL.md) gives the numbers",
+    )
+    shadowing_sigma_db: float = Field(
+        6.0,
+        ge=0.0,
+        description="rayleigh mode: std of the log-normal shadowing in dB; 6 dB is within the "
+        "3-8 dB measured indoors (factories and offices)",
+    )
+    shadowing_decorrelation_m: float = Field(
+        5.0,
+        gt=0,
+        description="rayleigh mode: Gudmundson decorrelation distance d_c, correlation "
+        "exp(-dd / d_c); 5 m is the scale of a shelf unit plus an aisle, the obstacles that "
+        "make the shadowing",
+    )
     min_distance_m: float = Field(1.0, gt=0, description="d is clipped below this (rayleigh mode)")
     nominal_distance_m: float = Field(
         10.0, gt=0, description="rayleigh mode: d where the UGV position is unknown (proxy)"

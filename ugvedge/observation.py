@@ -10,8 +10,9 @@ Normalization:
 - goal distance: d / ``sim.goal_distance_scale_m`` (20 m default), clipped to [0, 1];
   bearing and heading error: wrapped to [-pi, pi) and divided by pi, so in [-1, 1].
 - channel gain: (g_dB - min(levels_db)) / (max(levels_db) - min(levels_db)), clipped to [0, 1].
-  The paper's levels map to 0, 1/6, ..., 1; rayleigh gains (continuous, unbounded) map onto the
-  same scale and saturate outside the level range.
+  The paper's levels (the gains of the levels and markov modes) map to 0, 1/6, ..., 1; rayleigh
+  gains (continuous, unbounded) map onto the same scale and saturate outside the level range,
+  which holds ~99% of them over the warehouse floor by the calibration (docs/CHANNEL.md).
 
 Actions: normalized actions in [0, 1] (clipped when outside; NaN refused) map linearly to
 angular [-w_max, w_max] (``sim.w_max_radps``); the front UGV drives at the constant

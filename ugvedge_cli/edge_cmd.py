@@ -85,12 +85,10 @@ def edge(
 
     from edge_service.loading import ModelLoadError, load_models
     from edge_service.server import EdgeServer, serve
-    from edge_service.strategies import StrategyError, parse_strategy
+    from edge_service.strategies import StrategyError, strategy_from_settings
 
     try:
-        parse_strategy(
-            settings.edge.default_strategy, k_min=settings.codec.k_min, k_max=settings.codec.k_max
-        )
+        strategy_from_settings(settings.edge.default_strategy, settings)
     except StrategyError as exc:
         fail(f"--strategy: {exc}")
     try:

@@ -25,16 +25,15 @@ def eval_pipeline(
     record: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``controller`` (policies|expert) with k ``strategy``; print and write the JSON."""
-    from edge_service.strategies import StrategyError, parse_strategy
+    from edge_service.strategies import StrategyError, strategy_from_settings
     from training.evaluate import EvalSpec, evaluate
     from ugv_client.artifacts_loader import ModelArtifactError
     from ugvedge.artifacts import ArtifactError
 
     if controller not in ("policies", "expert"):
         fail(f"--controller must be policies or expert with --strategy, got {controller!r}")
-    c = settings.codec
     try:
-        parse_strategy(strategy, k_min=c.k_min, k_max=c.k_max)
+        strategy_from_settings(strategy, settings)
         settings.sim.preset(lidar_preset)
     except (StrategyError, ValueError) as exc:
         fail(str(exc))

@@ -10,9 +10,11 @@ from ugvedge import __version__
 from ugvedge.config import parse_assignments
 from ugvedge_cli import (
     bench,
+    channel_cmd,
     config_cmd,
     edge_cmd,
     eval_cmd,
+    frontier_cmd,
     health_cmd,
     loadtest,
     proxy_cmd,
@@ -65,11 +67,13 @@ def main(
 
 app.add_typer(config_cmd.app, name="config")
 app.add_typer(bench.app, name="bench")
+app.add_typer(channel_cmd.app, name="channel")
 app.add_typer(train_cmd.app, name="train")
 app.command("world")(world_cmd.world)
 app.command("proxy")(proxy_cmd.proxy)
 app.command("edge")(edge_cmd.edge)
 app.command("eval")(eval_cmd.eval_command)
+app.command("frontier")(frontier_cmd.frontier_command)
 app.command("render")(render_cmd.render_command)
 app.command("sweep")(sweep_cmd.sweep_command)
 app.command("plots")(sweep_cmd.plots_command)

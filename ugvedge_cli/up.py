@@ -92,10 +92,10 @@ def up(
     except ValueError as exc:
         fail(str(exc))
     if strategy is not None:
-        from edge_service.strategies import StrategyError, parse_strategy
+        from edge_service.strategies import StrategyError, strategy_from_settings
 
         try:
-            parse_strategy(strategy, k_min=s.codec.k_min, k_max=s.codec.k_max)
+            strategy_from_settings(strategy, s)
         except StrategyError as exc:
             fail(f"--strategy: {exc}")
     if episodes < pairs:

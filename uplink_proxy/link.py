@@ -9,9 +9,10 @@ frame.episode_seed)`` for its pair, the function the in-process pair (training/p
 per episode, so a distributed run sees the same g(t), loss and T_up as the in-process run, every
 episode, and episodes do not share one gain sequence (slots restart at 0 every episode).
 
-Rayleigh mode needs the UGV's distance to the access point; uplink frames carry no position
-(the proto stays as it is), so the proxy places every UGV at ``channel.nominal_distance_m`` from
-``channel.access_point_xy``. Levels mode (the paper's experiment, the default) needs no position.
+Rayleigh mode needs the UGV's distance to the access point: the frame's emulation bookkeeping
+carries the UGV's true position (``UplinkFrame.emulation.position``, not counted in N_b), the
+position the in-process pipeline uses, so both paths see the same gain there too. Whose uplink a
+frame travels on (pair, role) comes from its stream's binding, not from the frame.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import Literal
 
 from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.config import ChannelSettings
-from ugvedge.frames import FrameError, frame_bits, role_from_proto
+from ugvedge.frames import FrameError, frame_bits, frame_position
 from ugvedge.v1 import edge_pb2
 
 DropReason = Literal["loss", "outage"]
@@ -63,9 +64,6 @@ class UplinkModel:
     def __init__(self, settings: ChannelSettings, max_hold_s: float) -> None:
         self.settings = settings
         self.max_hold_s = float(max_hold_s)
-        ap_x, ap_y = settings.access_point_xy
-        # Where the proxy assumes a UGV is in rayleigh mode (see module docstring).
-        self.nominal_position_xy = (ap_x + settings.nominal_distance_m, ap_y)
         self._channels: OrderedDict[tuple[str, int], ShannonChannel] = OrderedDict()
 
     def channel(self, pair_id: str, episode_seed: int) -> ShannonChannel:
@@ -81,25 +79,34 @@ class UplinkModel:
             self._channels.move_to_end(key)
         return ch
 
-    def admit(self, frame: edge_pb2.UplinkFrame) -> Admission:
-        """Size and sample one frame. FrameError(INVALID_ARGUMENT) if the frame does not say
-        whose uplink it travels on (no pair id or no role): the channel cannot be sampled."""
-        if not frame.pair_id:
-            raise FrameError("INVALID_ARGUMENT", f"frame of slot {frame.slot} has no pair_id")
-        role = role_from_proto(frame.role)
+    def admit(self, frame: edge_pb2.UplinkFrame, pair_id: str, role: str) -> Admission:
+        """Size and sample one frame of ``pair_id``/``role`` (its stream's binding).
+        FrameError(INVALID_ARGUMENT) for a rayleigh-mode frame without the UGV's position, or a
+        position that is not finite: the channel cannot be sampled."""
         slot = int(frame.slot)
         bits = frame_bits(frame)
-        episode_seed = int(frame.episode_seed)
-        ch = self.channel(frame.pair_id, episode_seed)
-        position = self.nominal_position_xy if self.settings.mode == "rayleigh" else None
-        sample = ch.sample(role, slot, bits, position)
+        episode_seed = int(frame.emulation.episode_seed)
+        ch = self.channel(pair_id, episode_seed)
+        position = None
+        if self.settings.mode == "rayleigh":
+            position = frame_position(frame)
+            if position is None:
+                raise FrameError(
+                    "INVALID_ARGUMENT",
+                    f"rayleigh channel mode needs the UGV's position (emulation.position) in "
+                    f"every frame; slot {slot} of {pair_id}/{role} has none",
+                )
+        try:
+            sample = ch.sample(role, slot, bits, position)
+        except ValueError as exc:
+            raise FrameError("INVALID_ARGUMENT", str(exc)) from None
         drop: DropReason | None = None
         if ch.lost(role, slot):
             drop = "loss"
         elif not math.isfinite(sample.t_up_s) or sample.t_up_s > self.max_hold_s:
             drop = "outage"
         return Admission(
-            pair_id=frame.pair_id,
+            pair_id=pair_id,
             role=role,
             slot=slot,
             episode_seed=episode_seed,

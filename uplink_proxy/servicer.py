@@ -14,9 +14,11 @@ Each Control stream opens one upstream Control stream and runs three tasks:
   (no hold: the paper neglects the downlink).
 The handler coroutine writes downlinks to the client and ends the stream with the upstream's
 final status, or with the proxy's own (INVALID_ARGUMENT for bytes that are no UplinkFrame, see
-ugvedge/lenient_rpc.py, or a frame that names no pair/role; RESOURCE_EXHAUSTED for a client that
-outruns its holds). Streams share nothing but the event
-loop, so a long hold on one never delays another. A client cancel cancels the upstream call.
+ugvedge/lenient_rpc.py, a stream whose metadata binds it to no pair/role, or a rayleigh-mode frame
+without the UGV's position; the status ``StreamBinding.from_metadata`` gives for a stream without a
+session token; RESOURCE_EXHAUSTED for a client that outruns its holds). Streams share nothing
+but the event loop, so a long hold on one never delays another. A client cancel cancels the
+upstream call.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 
 import grpc
 
-from ugvedge.frames import FrameError
+from ugvedge.frames import FrameError, StreamBinding
 from ugvedge.lenient_rpc import Undecodable
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.hold import hold_until, now
@@ -140,6 +142,11 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
 
     # -- the uplink ---------------------------------------------------------------------------
     async def Control(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:  # noqa: N802
+        try:  # whose uplink this stream is: its binding (the edge checks the rest of it)
+            binding = StreamBinding.from_metadata(context.invocation_metadata())
+        except FrameError as exc:
+            self.metrics.frames_invalid.inc()
+            await context.abort(grpc.StatusCode[exc.code], f"proxy: {exc.message}")
         call = self.stub.Control(**_call_kwargs(context))
         # Bounded: a client that stops reading downlinks back-pressures the upstream stream.
         outbound: asyncio.Queue[Any] = asyncio.Queue(maxsize=self.max_queued_frames)
@@ -148,7 +155,7 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
         tasks = [
             asyncio.create_task(_guarded(job, outbound), name=f"{name} {peer}")
             for name, job in (
-                ("uplink-read", self._read_uplink(context, held, outbound)),
+                ("uplink-read", self._read_uplink(context, binding, held, outbound)),
                 ("uplink-send", self._send_uplink(call, held)),
                 ("downlink", self._read_downlink(call, outbound)),
             )
@@ -174,7 +181,11 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
                     await t
 
     async def _read_uplink(
-        self, context: grpc.aio.ServicerContext, held: asyncio.Queue[Any], out: asyncio.Queue[Any]
+        self,
+        context: grpc.aio.ServicerContext,
+        binding: StreamBinding,
+        held: asyncio.Queue[Any],
+        out: asyncio.Queue[Any],
     ) -> None:
         try:
             while True:
@@ -192,7 +203,7 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
                     await out.put(_End(grpc.StatusCode.INVALID_ARGUMENT, f"proxy: {frame.message}"))
                     return
                 try:
-                    adm = self.model.admit(frame)
+                    adm = self.model.admit(frame, binding.pair_id, binding.role)
                 except FrameError as exc:
                     await out.put(_End(grpc.StatusCode[exc.code], f"proxy: {exc.message}"))
                     return

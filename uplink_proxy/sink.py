@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import grpc
 
 from ugvedge.config import Settings
+from ugvedge.frames import StreamBinding
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.hold import now
 
@@ -23,6 +24,8 @@ from uplink_proxy.hold import now
 class Received:
     frame: edge_pb2.UplinkFrame
     received_s: float
+    pair_id: str  # from the stream's binding (its metadata, as the proxy passed it on)
+    role: str
 
 
 class RecordingSink(edge_pb2_grpc.EdgeOffloadServicer):
@@ -45,8 +48,9 @@ class RecordingSink(edge_pb2_grpc.EdgeOffloadServicer):
         return edge_pb2.EpisodeAck(episode_id=next(self._episodes))
 
     async def Control(self, request_iterator, context: grpc.aio.ServicerContext):  # noqa: N802
+        binding = StreamBinding.from_metadata(context.invocation_metadata())
         async for frame in request_iterator:
-            self.received.append(Received(frame, now()))
+            self.received.append(Received(frame, now(), binding.pair_id, binding.role))
             yield self.answer(frame)
 
     def answer(self, frame: edge_pb2.UplinkFrame) -> edge_pb2.Downlink:

@@ -15,7 +15,7 @@ def test_defaults_match_design() -> None:
     assert s.sim.max_slots == 600
     assert s.sim.preset().rays == 20_000
     assert (s.channel.bandwidth_hz, s.channel.power_w, s.channel.noise_w) == (200e3, 0.1, 1e-3)
-    assert s.channel.alpha == 3.0 and s.channel.mode == "levels"
+    assert s.channel.alpha == 3.0 and s.channel.mode == "markov"
     assert (s.codec.k_min, s.codec.k_max, s.codec.latent_dim) == (1, 127, 128)
     assert (s.reward.w6, s.reward.w7) == (0.8, 0.2)
     ports = (s.service.edge_port, s.service.proxy_port, s.service.world_port, s.service.admin_port)

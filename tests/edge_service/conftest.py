@@ -17,7 +17,7 @@ from edge_service.background import EdgeInThread
 from edge_service.loading import load_models
 from edge_service.stand_in import build_stand_in_models
 from ugvedge.config import Settings, load_settings
-from ugvedge.frames import build_uplink_frame, role_to_proto
+from ugvedge.frames import StreamBinding, build_uplink_frame, role_to_proto
 from ugvedge.observation import control_observation, front_command, k_observation, rear_command
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 
@@ -79,16 +79,16 @@ class _ControlPump:
 
 
 class RawStream(_ControlPump):
-    """A Control stream that sends raw bytes (so malformed messages reach the server)."""
+    """A Control stream that sends raw bytes (so malformed messages reach the server), bound by
+    ``metadata`` (a session's binding, or none)."""
 
-    def __init__(self, channel: grpc.Channel) -> None:
-        super().__init__(
-            channel.stream_stream(
-                "/ugvedge.v1.EdgeOffload/Control",
-                request_serializer=lambda b: b,
-                response_deserializer=edge_pb2.Downlink.FromString,
-            )
+    def __init__(self, channel: grpc.Channel, metadata: Any = None) -> None:
+        call = channel.stream_stream(
+            "/ugvedge.v1.EdgeOffload/Control",
+            request_serializer=lambda b: b,
+            response_deserializer=edge_pb2.Downlink.FromString,
         )
+        super().__init__(lambda it: call(it, metadata=metadata))
 
     def send(self, data: bytes) -> None:
         self._out.put(data)
@@ -107,10 +107,12 @@ def raw_stream() -> type[RawStream]:
 
 
 class UgvStream(_ControlPump):
-    """One Control stream driven from blocking code: ``send`` frames, ``recv`` downlinks."""
+    """One Control stream driven from blocking code: ``send`` frames, ``recv`` downlinks.
+    ``metadata``: the stream's binding (``StreamBinding.metadata()``), or anything a test wants
+    the edge to see at stream open."""
 
-    def __init__(self, stub: edge_pb2_grpc.EdgeOffloadStub) -> None:
-        super().__init__(stub.Control)
+    def __init__(self, stub: edge_pb2_grpc.EdgeOffloadStub, metadata: Any = None) -> None:
+        super().__init__(lambda it: stub.Control(it, metadata=metadata))
 
     def send(self, frame: edge_pb2.UplinkFrame) -> None:
         self._out.put(frame)
@@ -157,7 +159,15 @@ class Ugv:
             edge_pb2.JoinRequest(pair_id=pair_id, role=role_to_proto(role), client_version="t")
         )
         self.token = self.join_reply.session_token
-        self.stream = UgvStream(self.stub)
+        self.binding = StreamBinding(
+            token=self.token,
+            pair_id=pair_id,
+            role=role,
+            codec_id=codec.codec_id,
+            codec_version=codec.version,
+            dtype="float32",
+        )
+        self.stream = UgvStream(self.stub, self.binding.metadata())
 
     def frame(
         self,
@@ -171,17 +181,11 @@ class Ugv:
         if z is None:
             z = np.random.default_rng([slot, k, len(self.role)]).normal(size=k).astype(np.float32)
         f = build_uplink_frame(
-            token=self.token,
-            pair_id=self.pair_id,
             role=self.role,
             slot=slot,
             latent_z=z,
-            k=k,
-            codec=self.codec,
             dtype="float32",
             goal=GOAL if self.role == "front" else None,
-            scan_time_s=slot * 0.1,
-            episode_seed=0,
         )
         if gain_db is not None:
             f.channel.gain_db = gain_db
@@ -195,8 +199,11 @@ class Ugv:
         self.stream.send(f)
         return f
 
-    def reopen(self) -> None:
-        self.stream = UgvStream(self.stub)
+    def reopen(self, metadata: Any = None) -> None:
+        """A new Control stream, bound to this session (or by ``metadata``)."""
+        self.stream = UgvStream(
+            self.stub, self.binding.metadata() if metadata is None else metadata
+        )
 
 
 @pytest.fixture

@@ -1,20 +1,23 @@
-"""Fuzz the edge's Control stream with generated and mutated UplinkFrames (hypothesis).
+"""Fuzz the edge's Control stream with generated and mutated stream bindings and UplinkFrames
+(hypothesis).
 
-Every frame goes as raw bytes over a real stream to a real edge server. An independent
-reference model of the documented frame checks (docs/EDGE.md, "Frame checks") says what each
-frame must get: a downlink (valid), nothing (a duplicate slot), or one exact gRPC status; the
-server must answer exactly that, with a non-empty message, and never crash. Meanwhile two valid
-pairs run on the same server from another thread: every one of their slots must be answered
-with the very command their own latents give (computed offline), never a stop or a late path.
+Every stream opens with a (sometimes damaged) binding in its metadata, and every frame goes as
+raw bytes over it to a real edge server. An independent reference model of the documented
+checks (docs/EDGE.md, "Frame checks") says what each stream open and frame must get: a downlink
+(valid), nothing (a duplicate slot), or one exact gRPC status; the server must answer exactly
+that, with a non-empty message, and never crash. Meanwhile two valid pairs run on the same
+server from another thread: every one of their slots must be answered with the very command
+their own latents give (computed offline), never a stop or a late path.
 
-`test_fuzz_frames_quick` (200 frames) runs in the quick suite; `test_fuzz_frames_10k` sends
-10,000 fuzzed frames (slow).
+`test_fuzz_frames_quick` (200 examples) runs in the quick suite; `test_fuzz_frames_10k` sends
+10,000 fuzzed examples (slow).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import string
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
@@ -28,7 +31,15 @@ from google.protobuf.message import DecodeError
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ugvedge.frames import build_uplink_frame
+from ugvedge.frames import (
+    MD_CODEC,
+    MD_CODEC_VERSION,
+    MD_DTYPE,
+    MD_PAIR,
+    MD_ROLE,
+    MD_TOKEN,
+    build_uplink_frame,
+)
 from ugvedge.v1 import edge_pb2
 
 SC = grpc.StatusCode
@@ -46,12 +57,34 @@ class RefSession:
 
 @dataclass
 class Reference:
-    """What the edge must answer, from docs/EDGE.md's check table (first failing check)."""
+    """What the edge must answer, from docs/EDGE.md's check table (first failing check): the
+    stream's binding when it opens, then each frame against that binding."""
 
     sessions: dict[str, RefSession]
     codec: dict[str, tuple[str, str]]  # role -> (codec_id, version)
     stream_session: RefSession | None = None
+    stream_dtype: str = "float32"
     tally: Counter = field(default_factory=Counter)
+
+    def judge_binding(self, md: dict[str, str]) -> str | SC:
+        """ "ok" (and the stream is bound) or the status the stream open must get."""
+        token = md.get(MD_TOKEN, "")
+        if not token:
+            return SC.UNAUTHENTICATED
+        if not md.get(MD_PAIR):
+            return SC.INVALID_ARGUMENT
+        role = md.get(MD_ROLE, "")
+        if role not in ("front", "rear") or md.get(MD_DTYPE, "") not in ("float32", "float16"):
+            return SC.INVALID_ARGUMENT
+        sess = self.sessions.get(token)
+        if sess is None:
+            return SC.UNAUTHENTICATED
+        if md[MD_PAIR] != sess.pair_id or role != sess.role:
+            return SC.PERMISSION_DENIED
+        if (md.get(MD_CODEC, ""), md.get(MD_CODEC_VERSION, "")) != self.codec[role]:
+            return SC.FAILED_PRECONDITION
+        self.stream_session, self.stream_dtype = sess, md[MD_DTYPE]
+        return "ok"
 
     def judge(self, data: bytes) -> str | SC:
         """ "ok", "duplicate", or the status code the frame must be refused with."""
@@ -59,57 +92,62 @@ class Reference:
             f = edge_pb2.UplinkFrame.FromString(data)
         except DecodeError:
             return SC.INVALID_ARGUMENT
-        sess = self.sessions.get(f.session_token)
-        if sess is None:
-            return SC.UNAUTHENTICATED
-        role = {1: "front", 2: "rear"}.get(int(f.role))
-        if role is None:
-            return SC.INVALID_ARGUMENT
-        if f.pair_id != sess.pair_id or role != sess.role:
-            return SC.PERMISSION_DENIED
-        if self.stream_session is not None and self.stream_session is not sess:
-            return SC.PERMISSION_DENIED
-        self.stream_session = sess
+        sess = self.stream_session
+        assert sess is not None and sess.role == "front"
         slot, last = int(f.slot), sess.last_slot
         if last is not None and slot == last:
             return "duplicate"
         if last is not None and slot < last and slot != 0:
             return SC.FAILED_PRECONDITION
-        if (f.codec_id, f.codec_version) != self.codec[role]:
-            return SC.FAILED_PRECONDITION
         if not 1 <= f.k <= 127:
             return SC.INVALID_ARGUMENT
-        size = {edge_pb2.DTYPE_FLOAT32: 4, edge_pb2.DTYPE_FLOAT16: 2}.get(int(f.dtype))
-        if size is None or len(f.payload) != f.k * size:
+        wire = np.dtype("<f4") if self.stream_dtype == "float32" else np.dtype("<f2")
+        if len(f.payload) != f.k * wire.itemsize:
             return SC.INVALID_ARGUMENT
-        wire = np.dtype("<f4") if size == 4 else np.dtype("<f2")
         if not np.isfinite(np.frombuffer(f.payload, dtype=wire)).all():
             return SC.INVALID_ARGUMENT
-        if role == "front":
-            g = f.goal
-            goal = (g.distance_m, g.bearing_rad, g.heading_error_rad)
-            if not f.HasField("goal") or not all(math.isfinite(v) for v in goal):
-                return SC.INVALID_ARGUMENT
-        elif f.HasField("goal"):
-            return SC.INVALID_ARGUMENT
+        if len(f.goal) != 3 or not all(math.isfinite(v) for v in f.goal):
+            return SC.INVALID_ARGUMENT  # the fuzzed stream is the front's: goal required
         if f.HasField("channel"):
             c = f.channel
             vals = (c.gain_db, c.rate_bps, c.t_up_s)
             if not all(math.isfinite(v) for v in vals) or c.t_up_s < 0 or c.rate_bps < 0:
                 return SC.INVALID_ARGUMENT
-        if not math.isfinite(f.scan_time_s):
-            return SC.INVALID_ARGUMENT
-        return "ok"
+        return "ok"  # emulation bookkeeping is the proxy's, never checked by the edge
 
 
-# -- generated and mutated frames -------------------------------------------------------------
+# -- generated and mutated bindings and frames --------------------------------------------------
 FLOATS = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.sampled_from([0.0, -1.0, 1e300, float("nan"), float("inf"), -float("inf")]),
 )
-TEXT = st.text(max_size=40)
+MD_TEXT = st.text(alphabet=string.ascii_letters + string.digits + "-_.", max_size=40)
 UINT32 = st.integers(0, 2**32 - 1)
 UINT64 = st.integers(0, 2**64 - 1)
+MD_KEYS = (MD_TOKEN, MD_PAIR, MD_ROLE, MD_CODEC, MD_CODEC_VERSION, MD_DTYPE)
+
+
+@st.composite
+def fuzz_binding(draw: Any, h: FuzzHarness) -> dict[str, str]:
+    """The fuzz front's binding; a quarter of new streams get 1..3 of its fields damaged."""
+    md = dict(h.fz["front"].binding.metadata())
+    if draw(st.integers(0, 3)) == 0:
+        candidates = {
+            MD_TOKEN: h.tokens,
+            MD_PAIR: ["fz", "other", ""],
+            MD_ROLE: ["front", "rear", "side", ""],
+            MD_CODEC: ["lsa", "prefix"],
+            MD_CODEC_VERSION: [h.codec["front"][1], "0" * 16],
+            MD_DTYPE: ["float32", "float16", "int8", ""],
+        }
+        for _ in range(draw(st.integers(1, 3))):
+            key = draw(st.sampled_from(MD_KEYS))
+            if draw(st.booleans()):
+                md.pop(key, None)
+            else:
+                value = draw(st.one_of(MD_TEXT, st.sampled_from(candidates[key])))
+                md[key] = value.replace("ok-", "xx-")  # never a valid pair's own binding
+    return md
 
 
 @st.composite
@@ -121,27 +159,20 @@ def fuzz_frame(draw: Any, h: FuzzHarness) -> bytes:
     last = front.last_slot if front.last_slot is not None else -1
     if kind == "scratch":
         f = edge_pb2.UplinkFrame(
-            session_token=draw(st.one_of(TEXT, st.sampled_from(h.tokens))),
-            pair_id=draw(st.one_of(TEXT, st.just("fz"))).replace("ok-", "xx-"),
-            role=draw(st.integers(0, 5)),
             slot=draw(st.integers(0, 2**40)),
             k=draw(UINT32),
             payload=draw(st.binary(max_size=600)),
-            dtype=draw(st.integers(0, 4)),
-            codec_id=draw(st.one_of(TEXT, st.just(h.codec["front"][0]))),
-            codec_version=draw(st.one_of(TEXT, st.just(h.codec["front"][1]))),
-            scan_time_s=draw(FLOATS),
-            episode_seed=draw(UINT64),
+            goal=draw(st.lists(FLOATS, max_size=5)),
         )
         if draw(st.booleans()):
-            f.goal.distance_m, f.goal.bearing_rad = draw(FLOATS), draw(FLOATS)
+            f.emulation.episode_seed = draw(UINT64)
         return f.SerializeToString()
     k = draw(st.integers(1, 127))
     z = np.asarray(draw(st.lists(st.floats(-5, 5, width=32), min_size=k, max_size=k)), "<f4")
+    dtype = h.ref.stream_dtype if draw(st.integers(0, 4)) else "float16"
     f = build_uplink_frame(
-        token=front.token, pair_id="fz", role="front", slot=last + 1, latent_z=z, k=k,
-        codec=h.codecs["front"], dtype=draw(st.sampled_from(["float32", "float16"])),
-        goal=GOAL, scan_time_s=0.1 * (last + 1), episode_seed=draw(UINT64),
+        role="front", slot=last + 1, latent_z=z, dtype=dtype, goal=GOAL,
+        episode_seed=draw(UINT64), position_xy=(draw(st.floats(-50, 50)), 0.0),
     )  # fmt: skip
     if draw(st.booleans()):
         f.channel.gain_db, f.channel.rate_bps = draw(st.floats(-40, 40)), 1e5
@@ -160,45 +191,26 @@ def fuzz_frame(draw: Any, h: FuzzHarness) -> bytes:
         return bytes(data)
     for _ in range(draw(st.integers(0, 4))):
         field_ = draw(st.sampled_from(MUTATIONS))
-        field_(f, draw, h, last)
+        field_(f, draw, h, last, dtype)
     return f.SerializeToString()
 
 
-def _m_token(f, draw, h, last):
-    f.session_token = draw(st.one_of(st.text(max_size=40), st.sampled_from(h.tokens)))
-
-
-def _m_token_char(f, draw, h, last):
-    t = list(f.session_token or "x" * 32)
-    i = draw(st.integers(0, len(t) - 1))
-    t[i] = draw(st.sampled_from("abcXYZ019-_"))
-    f.session_token = "".join(t)
-
-
-def _m_pair(f, draw, h, last):
-    f.pair_id = draw(st.one_of(TEXT, st.sampled_from(["fz", "other", ""]))).replace("ok-", "xx-")
-
-
-def _m_role(f, draw, h, last):
-    f.role = draw(st.integers(0, 7))
-
-
-def _m_slot(f, draw, h, last):
+def _m_slot(f, draw, h, last, dtype):
     f.slot = draw(st.sampled_from([0, max(0, last), max(0, last - 1), last + 2, last + 1000]))
 
 
-def _m_k(f, draw, h, last):
+def _m_k(f, draw, h, last, dtype):
     f.k = draw(st.one_of(UINT32, st.sampled_from([0, 1, 127, 128, 2**32 - 1])))
 
 
-def _m_payload(f, draw, h, last):
+def _m_payload(f, draw, h, last, dtype):
     choice = draw(st.sampled_from(["random", "trim", "nonfinite"]))
     if choice == "random":
         f.payload = draw(st.binary(max_size=600))
     elif choice == "trim" and f.payload:
         f.payload = f.payload[: draw(st.integers(0, len(f.payload) - 1))]
     else:
-        wire = "<f2" if f.dtype == edge_pb2.DTYPE_FLOAT16 else "<f4"
+        wire = "<f2" if dtype == "float16" else "<f4"
         whole = len(f.payload) // np.dtype(wire).itemsize * np.dtype(wire).itemsize
         v = np.frombuffer(f.payload[:whole], wire).copy()
         if v.size:
@@ -206,25 +218,18 @@ def _m_payload(f, draw, h, last):
         f.payload = v.tobytes()
 
 
-def _m_dtype(f, draw, h, last):
-    f.dtype = draw(st.integers(0, 9))
+def _m_goal(f, draw, h, last, dtype):
+    choice = draw(st.sampled_from(["clear", "count", "value"]))
+    if choice == "clear":
+        del f.goal[:]
+    elif choice == "count":
+        del f.goal[:]
+        f.goal.extend(draw(st.lists(st.floats(-5, 5, width=32), max_size=6)))
+    elif len(f.goal):
+        f.goal[draw(st.integers(0, len(f.goal) - 1))] = draw(FLOATS)
 
 
-def _m_codec(f, draw, h, last):
-    if draw(st.booleans()):
-        f.codec_id = draw(st.one_of(TEXT, st.sampled_from(["lsa", "prefix"])))
-    else:
-        f.codec_version = draw(TEXT)
-
-
-def _m_goal(f, draw, h, last):
-    if draw(st.booleans()):
-        f.ClearField("goal")
-    else:
-        f.goal.heading_error_rad = draw(FLOATS)
-
-
-def _m_stamp(f, draw, h, last):
+def _m_stamp(f, draw, h, last, dtype):
     f.channel.gain_db, f.channel.rate_bps, f.channel.t_up_s = (
         draw(FLOATS),
         draw(FLOATS),
@@ -232,12 +237,12 @@ def _m_stamp(f, draw, h, last):
     )
 
 
-def _m_scan_time(f, draw, h, last):
-    f.scan_time_s = draw(FLOATS)
+def _m_emulation(f, draw, h, last, dtype):
+    f.emulation.episode_seed = draw(UINT64)
+    f.emulation.position.x_m, f.emulation.position.y_m = draw(FLOATS), draw(FLOATS)
 
 
-MUTATIONS = [_m_token, _m_token_char, _m_pair, _m_role, _m_slot, _m_k, _m_payload, _m_dtype,
-             _m_codec, _m_goal, _m_stamp, _m_scan_time]  # fmt: skip
+MUTATIONS = [_m_slot, _m_k, _m_payload, _m_goal, _m_stamp, _m_emulation]
 
 
 # -- the harness ------------------------------------------------------------------------------
@@ -270,11 +275,19 @@ class FuzzHarness:
         self.ref = Reference(
             sessions={s.token: s for s in self.sessions.values()}, codec=self.codec
         )
-        self.stream = self.raw_stream(self.channel)
+        self.stream: Any = None  # opened by the next example, with the binding it draws
         self.frames = 0
+        self.examples = 0
         self.outcomes: Counter = Counter()
 
-    def check(self, data: bytes) -> None:
+    def check(self, md: dict[str, str], data: bytes) -> None:
+        self.examples += 1
+        if self.stream is None:  # a fresh stream: bound by this example's binding
+            self.stream = self.raw_stream(self.channel, list(md.items()))
+            verdict = self.ref.judge_binding(md)
+            if verdict != "ok":
+                self._expect_refusal(verdict, md)
+                return
         expected = self.ref.judge(data)
         self.stream.send(data)
         self.frames += 1
@@ -292,13 +305,17 @@ class FuzzHarness:
                 assert isinstance(got, edge_pb2.Downlink), (f, got)
                 assert got.slot == slot and not got.stop, (f, got)
             return
+        self._expect_refusal(expected, data)
+
+    def _expect_refusal(self, expected: SC, what: Any) -> None:
+        if isinstance(what, dict):  # the binding was refused (frames count their own verdicts)
+            self.outcomes[f"binding {expected.name}"] += 1
         got = self.stream.next()
-        assert isinstance(got, grpc.RpcError), (expected, got, edge_pb2.UplinkFrame.FromString(
-            data) if _parses(data) else data)  # fmt: skip
-        assert got.code() == expected, (expected, got.code(), got.details(), data)
-        assert got.details(), (expected, data)
+        assert isinstance(got, grpc.RpcError), (expected, got, what)
+        assert got.code() == expected, (expected, got.code(), got.details(), what)
+        assert got.details(), (expected, what)
         self.stream.close()
-        self.stream = self.raw_stream(self.channel)  # a refused frame ends its stream only
+        self.stream = None  # a refused stream or frame ends its stream only
         self.ref.stream_session = None
 
 
@@ -361,14 +378,14 @@ def _run_fuzz(start_edge, connect, expected, raw_stream, caplog, n: int) -> None
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:
-        h.check(data.draw(fuzz_frame(h)))
+        h.check(data.draw(fuzz_binding(h)), data.draw(fuzz_frame(h)))
 
     try:
         fuzz()
     finally:
         valid.stop.set()
         valid.join(30)
-    assert h.frames >= n
+    assert h.examples >= n and h.frames > n // 2
     assert not valid.errors, valid.errors[:5]
     assert valid.slots >= 1
     # the server is alive and its counters agree with the reference model's verdicts
@@ -382,7 +399,7 @@ def _run_fuzz(start_edge, connect, expected, raw_stream, caplog, n: int) -> None
     assert 'frames_rejected_total{code="INTERNAL"}' not in metrics
     assert 'frames_rejected_total{code="UNKNOWN"}' not in metrics
     # several kinds of verdicts were exercised, valid frames among them
-    assert o["ok"] > 0 and len(o) >= 5, o
+    assert o["ok"] > 0 and len(o) >= 5 and any(k.startswith("binding") for k in o), o
     crashes = [r for r in caplog.records if r.levelno >= logging.ERROR]
     assert not crashes, [r.getMessage() for r in crashes][:5]  # no handler failed, none logged
     print(f"fuzz: {h.frames} frames, verdicts {dict(o)}, valid-pair slots {valid.slots}")

@@ -1,5 +1,5 @@
-"""Every frame check answers with its precise gRPC status, ends only the offending stream, and
-leaves the partner's and other pairs' streams working."""
+"""Every stream-binding and frame check answers with its precise gRPC status, ends only the
+offending stream, and leaves the partner's and other pairs' streams working."""
 
 from __future__ import annotations
 
@@ -13,32 +13,41 @@ from ugvedge.v1 import common_pb2, edge_pb2
 SC = grpc.StatusCode
 
 
-def _bad_token(f, pairs):
-    f.session_token = "x" * 32
+def _binding(**replace: object):
+    """A stream binding of the victim's front with fields replaced (None: left out)."""
+
+    def make(ugv, pairs) -> list[tuple[str, str]]:
+        md = dict(ugv.binding.metadata())
+        for key, value in replace.items():
+            name = f"ugvedge-{key.replace('_', '-')}"
+            value = value(pairs) if callable(value) else value
+            if value is None:
+                md.pop(name, None)
+            else:
+                md[name] = value
+        return list(md.items())
+
+    return make
 
 
-def _other_pairs_token(f, pairs):
-    f.session_token = pairs["other"]["front"].token
-
-
-def _role_mismatch(f, pairs):
-    f.role = common_pb2.ROLE_REAR
-
-
-def _role_unspecified(f, pairs):
-    f.role = common_pb2.ROLE_UNSPECIFIED
-
-
-def _pair_mismatch(f, pairs):
-    f.pair_id = "other"
-
-
-def _codec_version(f, pairs):
-    f.codec_version = "0" * 16
-
-
-def _codec_id(f, pairs):
-    f.codec_id = "prefix"
+BINDING_CASES = [
+    ("no token", _binding(session=None), SC.UNAUTHENTICATED, "ugvedge-session"),
+    ("unknown token", _binding(session="x" * 32), SC.UNAUTHENTICATED, "session token"),
+    (
+        "another pair's token",
+        _binding(session=lambda pairs: pairs["other"]["front"].token),
+        SC.PERMISSION_DENIED,
+        "bound to pair 'other'",
+    ),
+    ("role mismatch", _binding(role="rear"), SC.PERMISSION_DENIED, "role front"),
+    ("pair mismatch", _binding(pair="other"), SC.PERMISSION_DENIED, "claims pair 'other'"),
+    ("no pair", _binding(pair=None), SC.INVALID_ARGUMENT, "ugvedge-pair"),
+    ("unknown role", _binding(role="side"), SC.INVALID_ARGUMENT, "ugvedge-role"),
+    ("codec version", _binding(codec_version="0" * 16), SC.FAILED_PRECONDITION, "holds lsa@"),
+    ("codec id", _binding(codec="prefix"), SC.FAILED_PRECONDITION, "uses codec prefix"),
+    ("unknown dtype", _binding(dtype="int8"), SC.INVALID_ARGUMENT, "dtype"),
+    ("no dtype", _binding(dtype=None), SC.INVALID_ARGUMENT, "dtype"),
+]
 
 
 def _k_zero(f, pairs):
@@ -65,20 +74,16 @@ def _inf_payload(f, pairs):
     f.payload = z.tobytes()
 
 
-def _dtype_unspecified(f, pairs):
-    f.dtype = edge_pb2.DTYPE_UNSPECIFIED
-
-
-def _float16_length(f, pairs):
-    f.dtype = edge_pb2.DTYPE_FLOAT16  # 8 float32 values = 32 bytes; 8 float16 need 16
-
-
 def _no_goal(f, pairs):
-    f.ClearField("goal")
+    del f.goal[:]
+
+
+def _two_goal_values(f, pairs):
+    del f.goal[2]
 
 
 def _nan_goal(f, pairs):
-    f.goal.bearing_rad = float("nan")
+    f.goal[1] = float("nan")
 
 
 def _bad_stamp(f, pairs):
@@ -86,21 +91,13 @@ def _bad_stamp(f, pairs):
 
 
 CASES = [
-    ("unknown token", _bad_token, SC.UNAUTHENTICATED, "session token"),
-    ("another pair's token", _other_pairs_token, SC.PERMISSION_DENIED, "bound to pair 'other'"),
-    ("role mismatch", _role_mismatch, SC.PERMISSION_DENIED, "role front"),
-    ("pair mismatch", _pair_mismatch, SC.PERMISSION_DENIED, "claims pair 'other'"),
-    ("role unspecified", _role_unspecified, SC.INVALID_ARGUMENT, "ROLE_FRONT or ROLE_REAR"),
-    ("codec version", _codec_version, SC.FAILED_PRECONDITION, "holds lsa@"),
-    ("codec id", _codec_id, SC.FAILED_PRECONDITION, "uses codec prefix"),
     ("k = 0", _k_zero, SC.INVALID_ARGUMENT, "k must be in 1..127"),
     ("k = 128", _k_too_big, SC.INVALID_ARGUMENT, "k must be in 1..127"),
     ("payload length", _short_payload, SC.INVALID_ARGUMENT, "bytes"),
     ("NaN value", _nan_payload, SC.INVALID_ARGUMENT, "not finite"),
     ("inf value", _inf_payload, SC.INVALID_ARGUMENT, "not finite"),
-    ("dtype unspecified", _dtype_unspecified, SC.INVALID_ARGUMENT, "dtype"),
-    ("float16 length", _float16_length, SC.INVALID_ARGUMENT, "float16"),
     ("front without goal", _no_goal, SC.INVALID_ARGUMENT, "goal vector"),
+    ("goal of two values", _two_goal_values, SC.INVALID_ARGUMENT, "goal vector"),
     ("NaN goal", _nan_goal, SC.INVALID_ARGUMENT, "goal vector"),
     ("bad channel stamp", _bad_stamp, SC.INVALID_ARGUMENT, "channel stamp"),
 ]
@@ -146,6 +143,29 @@ def test_bad_frame_gets_its_status_and_harms_no_one_else(setup, name, mutate, co
     assert f'ugvedge_edge_frames_rejected_total{{code="{code.name}"}} 1.0' in metrics
 
 
+@pytest.mark.parametrize(
+    ("name", "metadata", "code", "needle"), BINDING_CASES, ids=[c[0] for c in BINDING_CASES]
+)
+def test_bad_binding_gets_its_status_and_harms_no_one_else(setup, name, metadata, code, needle):
+    """The stream is refused when it opens, before any frame; the UGV's own stream, its
+    partner and other pairs go on."""
+    edge, pairs = setup
+    victim = pairs["victim"]["front"]
+    bad = type(victim.stream)(victim.stub, metadata(victim, pairs))  # conftest's UgvStream
+    err = bad.expect_error()
+    assert err.code() == code, (name, err.code(), err.details())
+    assert needle in err.details(), err.details()
+    other = pairs["other"]
+    other["front"].send(1), other["rear"].send(1)
+    assert other["front"].stream.recv().slot == 1 and other["rear"].stream.recv().slot == 1
+    victim.send(1), pairs["victim"]["rear"].send(1)
+    assert victim.stream.recv().slot == 1 and pairs["victim"]["rear"].stream.recv().slot == 1
+    stats = httpx.get(f"{edge.admin_url}/v1/stats").json()
+    assert stats["frames"]["invalid"] == 1
+    metrics = httpx.get(f"{edge.admin_url}/metrics").text
+    assert f'ugvedge_edge_frames_rejected_total{{code="{code.name}"}} 1.0' in metrics
+
+
 def test_out_of_order_slot_refused(setup) -> None:
     edge, pairs = setup
     front = pairs["victim"]["front"]
@@ -159,14 +179,26 @@ def test_out_of_order_slot_refused(setup) -> None:
     assert stats["frames"]["out_of_order"] == 1
 
 
-def test_stream_may_not_switch_session(setup) -> None:
+def test_a_stream_is_its_bindings(setup) -> None:
+    """A frame's role is its stream's: a rear-shaped frame (no goal) on the front's stream is a
+    front frame without its goal vector; a goal on the rear's stream is refused; a float32
+    payload on a stream bound to float16 has the wrong length."""
     _edge, pairs = setup
-    front = pairs["victim"]["front"]
-    rear = pairs["victim"]["rear"]
+    front, rear = pairs["victim"]["front"], pairs["victim"]["rear"]
     front.send(1)
-    front.stream.send(rear.frame(1))  # valid frame, but another session's, on this stream
+    front.stream.send(rear.frame(2))
     err = front.stream.expect_error()
-    assert err.code() == SC.PERMISSION_DENIED and "open a new stream" in err.details()
+    assert err.code() == SC.INVALID_ARGUMENT and "goal vector" in err.details()
+    rear.send(1)
+    rear.stream.send(front.frame(2))
+    err = rear.stream.expect_error()
+    assert err.code() == SC.INVALID_ARGUMENT and "only the front" in err.details()
+    half = dict(front.binding.metadata())
+    half["ugvedge-dtype"] = "float16"
+    front.reopen(list(half.items()))
+    front.stream.send(front.frame(3, k=8))  # 32 bytes; 8 float16 values need 16
+    err = front.stream.expect_error()
+    assert err.code() == SC.INVALID_ARGUMENT and "float16" in err.details()
 
 
 def test_join_and_report_checks(setup) -> None:
@@ -215,14 +247,14 @@ def test_join_and_report_checks(setup) -> None:
 def test_rejoin_invalidates_old_token(setup) -> None:
     _edge, pairs = setup
     front = pairs["victim"]["front"]
-    old = front.token
+    old_stream, old_md = front.stream, front.binding.metadata()
     front.join_reply = front.stub.Join(
         edge_pb2.JoinRequest(pair_id="victim", role=common_pb2.ROLE_FRONT)
     )
-    f = front.frame(1)
-    f.session_token = old
-    front.reopen()
-    front.stream.send(f)
+    old_stream.send(front.frame(1))  # a stream bound to the replaced session
+    err = old_stream.expect_error()
+    assert err.code() == SC.UNAUTHENTICATED and "replaced" in err.details()
+    front.reopen(old_md)  # and no new stream opens with the old token
     assert front.stream.expect_error().code() == SC.UNAUTHENTICATED
 
 
@@ -270,9 +302,10 @@ def test_session_tokens_unguessable_and_bound(setup) -> None:
         (near, "t0", common_pb2.ROLE_FRONT, SC.UNAUTHENTICATED),
         (tokens[300], "t0", common_pb2.ROLE_FRONT, SC.UNAUTHENTICATED),  # replaced by a rejoin
     ]:
-        f = front.frame(1)
-        f.session_token, f.pair_id, f.role = token, pair_id, role
-        front.reopen()
-        front.stream.send(f)
+        md = dict(front.binding.metadata())
+        md.update({"ugvedge-session": token, "ugvedge-pair": pair_id})
+        md["ugvedge-role"] = "front" if role == common_pb2.ROLE_FRONT else "rear"
+        front.reopen(list(md.items()))
+        front.stream.send(front.frame(1))
         err = front.stream.expect_error()
         assert err.code() == code, err.details()

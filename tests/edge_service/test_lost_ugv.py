@@ -4,6 +4,7 @@ itself does not count as lost."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import httpx
@@ -73,6 +74,7 @@ def test_lost_ugv_stops_partner_aborts_episode_once(two_pairs, report_episode) -
         edge_pb2.JoinRequest(pair_id="a", role=common_pb2.ROLE_FRONT)
     )
     front.token = front.join_reply.session_token
+    front.binding = dataclasses.replace(front.binding, token=front.token)
     front.reopen()
     a["front"].send(3), a["rear"].send(3)
     for r in ("front", "rear"):
@@ -93,7 +95,7 @@ def test_refused_stream_is_not_a_lost_ugv(two_pairs) -> None:
     edge, pairs = two_pairs
     a = pairs["a"]
     f = a["front"].frame(1)
-    f.role = common_pb2.ROLE_UNSPECIFIED
+    f.k = 0  # refused: INVALID_ARGUMENT
     a["front"].stream.send(f)
     a["front"].stream.expect_error()
     a["rear"].send(1)  # answered at the deadline with the front's last latent: a command

@@ -82,7 +82,7 @@ def test_complete_overtaken_superseded_and_late(tmp_path) -> None:
         (5, "complete", ("front", "rear"), 0.0, 0.9),
     ]
     assert p.counts["late"] == 2 and p.counts["dropped_late"] == 1 and p.counts["slots"] == 6
-    assert round(float(p.last_latent["rear"][0]), 4) == 1.0
+    assert round(float(p.memory.latent["rear"][0]), 4) == 1.0
     assert not p.pending and c.deadlines.live() == 0
     c.store.close()
 
@@ -133,3 +133,68 @@ def test_restart_and_end_episode(tmp_path) -> None:
         (1, "superseded"),
         (0, "complete"),
     ]
+
+
+def stamped(slot, value, *, gain, t_up, goal=None):
+    return RoleFrame(slot=slot, latent=np.full(4, value, np.float32), k=5, goal=goal,
+                     gain_db=gain, t_up_s=t_up, t_recv=0.0)  # fmt: skip
+
+
+def test_missing_frame_reuses_last_goal_and_gain_with_the_present_t_up(tmp_path) -> None:
+    """ugvedge.slot_rules at the coordinator: a lost front frame -> the last goal and gain the
+    edge received, and the front's downlink reports the rear's T_up (its command's delay)."""
+
+    async def go():
+        c, jobs = make(tmp_path, deadline=10)
+        p = c.pair("g")
+        c.submit(p, "front", stamped(0, 0.1, gain=20.0, t_up=0.01, goal=(4.0, 0.1, 0.0)),
+                 restart=False)  # fmt: skip
+        c.submit(p, "rear", stamped(0, 0.2, gain=-10.0, t_up=0.03), restart=False)
+        c.submit(p, "rear", stamped(1, 0.3, gain=-30.0, t_up=0.12), restart=False)
+        c.flush(p)  # the front's slot-1 frame was lost
+        return c, jobs
+
+    c, jobs = run(go())
+    j = jobs[1]
+    assert (j.slot, j.present) == (1, ("rear",))
+    assert j.goal == (4.0, 0.1, 0.0) and j.gains_db == (20.0, -30.0)
+    assert j.t_up_s == {"front": 0.12, "rear": 0.12}
+    assert round(float(j.x_front[0]), 4) == 0.1
+    c.store.close()
+
+
+def test_episode_end_forgets_reused_state_and_resets_next_k(tmp_path) -> None:
+    """Episodes are independent: after end_episode a missing role gets the prior again, no goal
+    or gain, and the pair's next_k (and JoinReply.initial_k) is the strategy's initial k; a
+    slot of the old episode that finishes later does not set the new episode's k."""
+
+    async def go():
+        c, jobs = make(tmp_path, deadline=10)
+        p = c.pair("e")
+        c.submit(p, "front", stamped(0, 0.1, gain=20.0, t_up=0.01, goal=(4.0, 0.0, 0.0)),
+                 restart=False)  # fmt: skip
+        c.submit(p, "rear", stamped(0, 0.2, gain=-10.0, t_up=0.03), restart=False)
+        old = jobs[-1]
+        old.commands = {"front": (0.5, 0.0), "rear": (0.5, 0.0)}
+        old.next_k = (40, 50)
+        c.finish(old)
+        assert p.next_k == {"front": 40, "rear": 50}
+        c.submit(p, "front", stamped(1, 0.3, gain=20.0, t_up=0.01, goal=(3.0, 0.0, 0.0)),
+                 restart=False)  # fmt: skip
+        c.end_episode(p)  # ReportEpisode with slot 1 half filled: answered now
+        flushed = jobs[-1]
+        assert p.next_k == {"front": 3, "rear": 3} and c.episode_initial_k(p) == 3
+        flushed.commands = {"front": (0.5, 0.0), "rear": (0.5, 0.0)}
+        flushed.next_k = (60, 70)
+        c.finish(flushed)  # the old episode's slot, inferred after the episode ended
+        assert p.next_k == {"front": 3, "rear": 3}
+        c.submit(p, "rear", stamped(0, 0.4, gain=-20.0, t_up=0.02), restart=False)
+        c.flush(p)  # the new episode's front frame of slot 0 was lost
+        return c, jobs
+
+    c, jobs = run(go())
+    j = jobs[-1]
+    assert (j.slot, j.present) == (0, ("rear",))
+    np.testing.assert_array_equal(j.x_front, PRIOR["front"])
+    assert j.goal == (0.0, 0.0, 0.0) and j.gains_db == (None, -20.0)
+    c.store.close()

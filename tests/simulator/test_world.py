@@ -159,6 +159,44 @@ def test_command_takes_effect_at_its_apply_time(world: WarehouseWorld) -> None:
     assert world.state().rear.command == (world.sim.clamp_preload_mps, 0.0)
 
 
+def test_late_command_for_an_older_slot_is_dropped_and_counted(world: WarehouseWorld) -> None:
+    """Slot 0's command held 250 ms on the uplink lands after slot 1's (10 ms): it answers an
+    older slot than the one in force, so it is discarded (counted), not applied over it."""
+    world.reset(SEED)
+    assert world.set_command("front", 0.0, 1.0, 0.25, slot=0)
+    world.step_slot()
+    assert world.set_command("front", 0.0, -1.0, world.sim_time + 0.01, slot=1)
+    world.step_slot()  # t = 0.2: slot 1's command in force
+    assert world.state().front.command == (0.0, -1.0)
+    world.step_slot()  # t = 0.3: slot 0's apply time passed
+    assert world.state().front.command == (0.0, -1.0)
+    assert world.stale_commands == {"front": 1, "rear": 0}
+    # a command for an older slot than the one in force is refused at once, and counted
+    assert not world.set_command("front", 0.0, 0.5, world.sim_time, slot=0)
+    world.step_slot()
+    assert world.state().front.command == (0.0, -1.0)
+    assert world.stale_commands["front"] == 2 and world.stale_commands_total == 2
+    # the same slot replaces the command in force; the default slot is the current one
+    assert world.set_command("front", 0.0, 0.2, world.sim_time, slot=1)
+    assert world.set_command("rear", 0.4, 0.0, world.sim_time)
+    world.step_slot()
+    st = world.state()
+    assert st.front.command == (0.0, 0.2) and st.rear.command == (0.4, 0.0)
+    world.reset(SEED)  # counted per episode; the total stays
+    assert world.stale_commands == {"front": 0, "rear": 0} and world.stale_commands_total == 2
+
+
+def test_commands_in_slot_order_all_apply(world: WarehouseWorld) -> None:
+    """An older slot's command that lands before the newer one's is applied, then replaced."""
+    world.reset(SEED)
+    world.set_command("front", 0.0, 1.0, 0.12, slot=0)
+    world.step_slot()
+    world.set_command("front", 0.0, -1.0, 0.15, slot=1)
+    world.step_slot()
+    assert world.state().front.command == (0.0, -1.0)
+    assert world.stale_commands == {"front": 0, "rear": 0}
+
+
 def test_set_command_refuses_bad_input(world: WarehouseWorld) -> None:
     world.reset(SEED)
     with pytest.raises(ValueError, match="role"):

@@ -268,6 +268,28 @@ def test_missing_role_keeps_its_last_command(server: ServerThread) -> None:
     assert rear_moved == pytest.approx(front_moved, rel=0.05)
 
 
+def test_drive_for_an_older_slot_landing_late_is_dropped_and_counted(
+    server: ServerThread, stub: world_pb2_grpc.WorldStub
+) -> None:
+    """The Drive path tags each command with its slot: slot 0's front command, 250 ms after its
+    scan, would land after slot 1's (10 ms after slot 1's scan); the world discards it and the
+    clock's status counts it."""
+    pre = server.running.clock._sim.clamp_preload_mps
+    stub.Reset(world_pb2.ResetRequest(seed=SEED), timeout=30)
+    assert server.running.clock.snapshot().stale_commands == 0
+    _drive(stub, FRONT, 0, 0.0, 1.0, 0.25)
+    _drive(stub, REAR, 0, pre, 0.0, 0.0)
+    _drive(stub, FRONT, 1, 0.0, -1.0, 0.01)
+    _drive(stub, REAR, 1, pre, 0.0, 0.0)
+    _drive(stub, FRONT, 2, 0.0, -1.0, 0.01)
+    st = _drive(stub, REAR, 2, pre, 0.0, 0.0)
+    assert st.slot == 3
+    assert server.world_call(lambda w: w.state().front.command) == (0.0, -1.0)
+    assert server.running.clock.snapshot().stale_commands == 1
+    stub.Reset(world_pb2.ResetRequest(seed=SEED), timeout=30)  # counted per episode
+    assert server.running.clock.snapshot().stale_commands == 0
+
+
 def test_realtime_clock_never_runs_early() -> None:
     s = _settings(max_slots=50)
     srv = ServerThread(

@@ -113,8 +113,9 @@ def test_run_episode_and_summary(pair: InProcessPair) -> None:
         pair.set_k(0, 5)
 
 
+@pytest.mark.parametrize("mode", ["markov", "levels", "rayleigh"])
 def test_frames_carry_the_episode_seed_and_the_proxy_samples_the_same_channel(
-    pair: InProcessPair, monkeypatch: pytest.MonkeyPatch
+    pair: InProcessPair, monkeypatch: pytest.MonkeyPatch, mode: str
 ) -> None:
     """The frames the in-process pair builds carry the episode's layout seed; fed to the
     proxy's UplinkModel they get exactly the pair's bits, g(t) and T_up, episode after episode
@@ -136,15 +137,17 @@ def test_frames_carry_the_episode_seed_and_the_proxy_samples_the_same_channel(
         return built[-1]
 
     monkeypatch.setattr(onboard, "build_uplink_frame", recording)
-    proxy = UplinkModel(pair.settings.channel, max_hold_s=math.inf)
+    channel = pair.settings.channel.model_copy(update={"mode": mode})
+    monkeypatch.setattr(pair, "settings", pair.settings.model_copy(update={"channel": channel}))
+    proxy = UplinkModel(channel, max_hold_s=math.inf)
     ex = ExpertController(pair.sim)
     gains = {}
     for seed in (100_005, 100_006):
         fr, seq = pair.reset(seed, k_initial=(9, 40)), []
         for _ in range(4):
             for role, frame in zip(("front", "rear"), built[-2:], strict=True):
-                adm = proxy.admit(frame)
-                assert frame.episode_seed == seed and adm.episode_seed == seed
+                adm = proxy.admit(frame, pair.pair_id, role)
+                assert frame.emulation.episode_seed == seed and adm.episode_seed == seed
                 assert (adm.slot, adm.role) == (fr.slot, role)
                 assert adm.bits == fr.bits[role]
                 assert adm.gain_db == fr.gain_db[role]
@@ -155,3 +158,75 @@ def test_frames_carry_the_episode_seed_and_the_proxy_samples_the_same_channel(
             fr = pair.sense()
         gains[seed] = seq
     assert gains[100_005] != gains[100_006]
+
+
+def test_dropped_frames_are_filled_in_as_the_pair_coordinator_does(
+    pair: InProcessPair, monkeypatch: pytest.MonkeyPatch, tmp_path
+) -> None:
+    """One set of slot rules, used twice (ugvedge.slot_rules): two in-process episodes under
+    40% uplink loss, every frame that reached the edge fed to the served edge's PairCoordinator,
+    give the same latents, goal, gains, downlink T_up and present roles as the in-process edge
+    view, slot by slot; a slot that lost both frames is processed by neither (in-process: not
+    answered, both UGVs fail safe). Nothing carries over from one episode to the next."""
+    import asyncio
+
+    from edge_service.metrics import EdgeMetrics
+    from edge_service.pairing import PairCoordinator, RoleFrame
+    from edge_service.store import EdgeStore
+    from simulator.expert import ExpertController
+    from ugvedge.config import ROLES
+
+    channel = pair.settings.channel.model_copy(update={"loss_prob": 0.4})
+    monkeypatch.setattr(pair, "settings", pair.settings.model_copy(update={"channel": channel}))
+    strat = parse_strategy("fixed:12", k_min=1, k_max=127)
+    ex = ExpertController(pair.sim)
+    seen = {"complete": 0, "one_lost": 0, "both_lost": 0}
+
+    async def go() -> None:
+        jobs: list = []
+        store = EdgeStore(tmp_path / "rules.sqlite3", flush_s=3600)
+        c = PairCoordinator(
+            priors=pair.priors, slot_deadline_s=3600, dispatch=jobs.append, store=store,
+            metrics=EdgeMetrics(), default_strategy=lambda _p: strat, initial_k=lambda _s: 12,
+        )  # fmt: skip
+        p = c.pair(pair.pair_id)
+        try:
+            for seed in (100_007, 100_008):
+                c.end_episode(p)  # ReportEpisode of the previous episode
+                fr = pair.reset(seed, k_initial=12)
+                while True:
+                    n = len(jobs)
+                    for role in ROLES:
+                        if fr.lost[role]:
+                            continue
+                        c.submit(p, role, RoleFrame(
+                            slot=fr.slot, latent=fr.x_tilde[role], k=fr.k[role],
+                            goal=fr.goal if role == "front" else None,
+                            gain_db=fr.channel_gain_db[role], t_up_s=fr.t_up_s[role],
+                            t_recv=0.0,
+                        ), restart=False)  # fmt: skip
+                    c.flush(p)  # a half slot: processed at once (the deadline, superseded)
+                    if not fr.answered:
+                        assert len(jobs) == n and all(fr.lost.values())
+                        assert fr.apply_delay_s == {"front": 0.0, "rear": 0.0}
+                        seen["both_lost"] += 1
+                    else:
+                        (job,) = jobs[n:]
+                        assert job.present == tuple(r for r in ROLES if not fr.lost[r])
+                        np.testing.assert_array_equal(job.x_front, fr.x_tilde["front"])
+                        np.testing.assert_array_equal(job.x_rear, fr.x_tilde["rear"])
+                        assert job.goal == fr.goal
+                        assert job.gains_db == (fr.gain_db["front"], fr.gain_db["rear"])
+                        assert job.t_up_s == fr.apply_delay_s
+                        seen["one_lost" if len(job.present) == 1 else "complete"] += 1
+                    o = pair.apply(fr, pair.expert_commands(fr, ex))
+                    pair.set_k(*pair.k_after(fr, (12, 12)))
+                    if o is not None:
+                        break
+                    fr = pair.sense()
+        finally:
+            store.close()
+
+    asyncio.run(go())
+    assert seen["complete"] and seen["one_lost"] and seen["both_lost"], seen
+    print(f"slots under 40% loss: {seen}")

@@ -57,12 +57,22 @@ def stack_settings(tmp_path: Path, models_dir: Path, **sections: dict[str, Any])
 
 
 class RecordingWorldFactory:
-    """Builds WarehouseWorlds whose set_command calls are recorded: (episode, slot, role, v, w)."""
+    """Builds WarehouseWorlds whose set_command calls are recorded: ``commands`` (episode, slot,
+    role, v, w), ``apply_times`` (episode, slot, role, apply_at, the slot the command answers),
+    and each episode's count of stale commands the world discarded (``episode_stale``)."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.commands: list[tuple[int, int, str, float, float]] = []
+        self.apply_times: list[tuple[int, int, str, float, int | None]] = []
+        self._stale: list[int] = []  # of the episodes before the current one
+        self.world: Any = None
         self.episode = 0
+
+    def episode_stale(self) -> list[int]:
+        """Stale commands the world discarded, per episode so far (index episode - 1)."""
+        current = [sum(self.world.stale_commands.values())] if self.episode else []
+        return self._stale + current
 
     def __call__(self):
         from simulator.world import WarehouseWorld
@@ -71,15 +81,21 @@ class RecordingWorldFactory:
 
         class _Recording(WarehouseWorld):
             def reset(self, seed: int) -> None:
+                if rec.episode:
+                    rec._stale.append(sum(self.stale_commands.values()))
                 super().reset(seed)
                 rec.episode += 1
 
-            def set_command(self, role, linear, angular, apply_at_sim_time):
+            def set_command(self, role, linear, angular, apply_at_sim_time, *, slot=None):
                 rec.commands.append((rec.episode, self.slot, role, float(linear), float(angular)))
-                super().set_command(role, linear, angular, apply_at_sim_time)
+                rec.apply_times.append(
+                    (rec.episode, self.slot, role, float(apply_at_sim_time), slot)
+                )
+                return super().set_command(role, linear, angular, apply_at_sim_time, slot=slot)
 
         with quiet_stdout():
-            return _Recording(self.settings.sim, mode="direct")
+            self.world = _Recording(self.settings.sim, mode="direct")
+        return self.world
 
 
 def onboard_stacks(settings: Settings) -> dict[str, OnboardStack]:

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,10 @@ from uplink_proxy.server import start_proxy_server
 
 SEED = 200_003
 EPISODES = 8  # of the loss test (stand-in policies drop the box within a few slots)
+# distributed == in-process under loss: channel seed 5 drops, in these episodes from SEED, one
+# frame of 3 slots and both frames of 2 (stand-in episodes last 2-3 slots)
+LOSS_CHANNEL_SEED = 5
+LOSS_EPISODES = 3
 
 
 async def _run_distributed(dist, s, seed: int, episodes: int = 1):
@@ -51,10 +56,22 @@ async def _run_distributed(dist, s, seed: int, episodes: int = 1):
     return clients, rec, admitted
 
 
-def _run_in_process(dist, s, seeds: list[int]):
-    """The same episodes through InProcessPair (the UGV processes' own encoders and codecs):
-    per-episode stats, every command the world receives as (episode, slot, role, v, w) and
-    every frame's channel as (episode seed, slot, role) -> (bits, g, T_up)."""
+@dataclass
+class LocalRun:
+    """What ``_run_in_process`` records: per-episode stats; every command the world receives as
+    (episode, slot, role, v, w) and as (episode, slot, role, apply time, slot it answers); every
+    frame's channel as (episode seed, slot, role) -> (bits, g, T_up) and whether the uplink
+    dropped it."""
+
+    stats: list
+    cmds: list
+    applies: list
+    channel: dict
+    dropped: dict
+
+
+def _run_in_process(dist, s, seeds: list[int]) -> LocalRun:
+    """The same episodes through InProcessPair (the UGV processes' own encoders and codecs)."""
     from training.pair_loop import InProcessPair
 
     stacks = dist.onboard_stacks(s)
@@ -65,34 +82,34 @@ def _run_in_process(dist, s, seeds: list[int]):
         {r: stacks[r].codec for r in ROLES},
         lidar_preset="tiny",
     )
-    cmds: list = []
-    channel: dict = {}
+    run = LocalRun([], [], [], {}, {})
     original_set, original_apply = pair.world.set_command, pair.apply
     episode = 0
 
-    def recording_set(role, linear, angular, apply_at):
-        cmds.append((episode, pair.world.slot, role, float(linear), float(angular)))
-        original_set(role, linear, angular, apply_at)
+    def recording_set(role, linear, angular, apply_at, *, slot=None):
+        run.cmds.append((episode, pair.world.slot, role, float(linear), float(angular)))
+        run.applies.append((episode, pair.world.slot, role, float(apply_at), slot))
+        return original_set(role, linear, angular, apply_at, slot=slot)
 
     def recording_apply(frames, commands):
         for r in ROLES:
             key = (pair.seed, frames.slot, r)
-            channel[key] = (frames.bits[r], frames.gain_db[r], frames.t_up_s[r])
+            run.channel[key] = (frames.bits[r], frames.channel_gain_db[r], frames.t_up_s[r])
+            run.dropped[key] = frames.lost[r]
         return original_apply(frames, commands)
 
     pair.world.set_command = recording_set  # type: ignore[method-assign]
     pair.apply = recording_apply  # type: ignore[method-assign]
     strategy = parse_strategy(s.edge.default_strategy, k_min=s.codec.k_min, k_max=s.codec.k_max)
-    stats = []
     try:
         for seed in seeds:
             episode += 1
-            stats.append(
+            run.stats.append(
                 pair.run_episode(seed, controller="policies", policies=policies, strategy=strategy)
             )
     finally:
         pair.close()
-    return stats, cmds, channel
+    return run
 
 
 def _failsafe_slots(clients) -> dict[str, list]:
@@ -109,6 +126,14 @@ def _assert_same_commands(dist_cmds: list, local_cmds: list) -> None:
     for a, b in zip(sorted(dist_cmds), sorted(local_cmds), strict=True):
         assert a[:3] == b[:3]
         assert a[3:] == pytest.approx(b[3:], abs=1e-6), (a, b)
+
+
+def _assert_same_apply_times(dist_applies: list, local_applies: list) -> None:
+    """Every command takes effect at the same sim time, tagged with the same slot."""
+    assert len(dist_applies) == len(local_applies)
+    for a, b in zip(sorted(dist_applies), sorted(local_applies), strict=True):
+        assert (a[:3], a[4]) == (b[:3], b[4]), (a, b)
+        assert a[3] == pytest.approx(b[3], abs=1e-9), (a, b)
 
 
 def _shipped_models() -> Path | None:
@@ -141,14 +166,16 @@ def test_distributed_run_equals_in_process_pair(
     result = clients.front.stats.episode_results[0]
     dist_cmds = [c for c in rec.commands if c[0] == 1]
 
-    (st,), local_cmds, channel = _run_in_process(dist, s, [SEED])
+    local = _run_in_process(dist, s, [SEED])
+    (st,) = local.stats
 
     assert result["outcome"] == ("success" if st.success else "failure")
     assert result["reason"] == st.reason
     assert result["slots"] == st.slots > 0
     assert len(dist_cmds) == 2 * st.slots
-    _assert_same_commands(dist_cmds, local_cmds)
-    assert {(a.episode_seed, a.slot, a.role) for a in admitted} == set(channel)
+    _assert_same_commands(dist_cmds, local.cmds)
+    _assert_same_apply_times([a for a in rec.apply_times if a[0] == 1], local.applies)
+    assert {(a.episode_seed, a.slot, a.role) for a in admitted} == set(local.channel)
 
 
 @pytest.mark.slow
@@ -158,13 +185,15 @@ def test_back_to_back_episodes_distributed_equal_in_process(
     """Two episodes in a row: every episode has its own channel realization (slots restart at
     0, the channel is keyed by the episode's layout seed), and the distributed run equals the
     in-process one in both: outcomes, slot counts, commands and every frame's bits, g and T_up.
-    A fixed k strategy: the distributed edge carries next_k over episodes, the in-process pair
-    starts each at the strategy's initial k (DECISIONS.md), which agree only for fixed k."""
-    s = dist.stack_settings(tmp_path, stand_in_models, edge={"default_strategy": "fixed:20"})
+    The drl strategy (k varies per slot): both paths start every episode at the strategy's
+    initial k (ugvedge.slot_rules, rule 5), so the second episode does not inherit the first's
+    last next_k."""
+    s = dist.stack_settings(tmp_path, stand_in_models, edge={"default_strategy": "drl"})
     seeds = [SEED, SEED + 1]
     clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED, episodes=2))
     results = clients.front.stats.episode_results
-    stats, local_cmds, channel = _run_in_process(dist, s, seeds)
+    local = _run_in_process(dist, s, seeds)
+    stats, local_cmds, channel = local.stats, local.cmds, local.channel
 
     assert [r["seed"] for r in results] == seeds
     for r, st in zip(results, stats, strict=True):
@@ -175,6 +204,7 @@ def test_back_to_back_episodes_distributed_equal_in_process(
         )
         assert st.slots > 0
     _assert_same_commands([c for c in rec.commands if c[0] in (1, 2)], local_cmds)
+    _assert_same_apply_times([a for a in rec.apply_times if a[0] in (1, 2)], local.applies)
     assert all(a.drop is None for a in admitted)
     dist_channel = {(a.episode_seed, a.slot, a.role): (a.bits, a.gain_db, a.t_up_s)
                     for a in admitted}  # fmt: skip

@@ -13,7 +13,7 @@ from ugv_client.replay import LatentTrace, TraceError
 from ugvedge.artifacts import ArtifactStore
 from ugvedge.codec import load_codec
 from ugvedge.config import load_settings
-from ugvedge.frames import decode_frame_latent, frame_bits, frame_goal
+from ugvedge.frames import decode_frame_latent, frame_bits, frame_goal, frame_position
 
 SCANS = Path(__file__).resolve().parents[2] / "models" / "sample_scans.npz"
 
@@ -35,16 +35,24 @@ def _stack(models: Path, role: str) -> OnboardStack:
 def test_step_builds_a_frame_the_edge_decodes(stand_in_models: Path, scan: np.ndarray) -> None:
     stack = _stack(stand_in_models, "front")
     goal = (5.0, 0.2, -0.1)
-    kw = dict(token="t" * 32, pair_id="p", slot=4, goal=goal, scan_time_s=0.4, episode_seed=7)
+    kw = dict(slot=4, goal=goal, episode_seed=7, position_xy=(3.5, -1.0))
     step = stack.step(scan, k=9, **kw)
     x = stack.latent(scan)
     assert np.array_equal(step.latent, x)
-    assert step.frame.k == 9 and step.frame.slot == 4 and step.frame.codec_version
-    assert step.frame.episode_seed == 7
-    decoded = decode_frame_latent(step.frame, stack.codec, 1, 127)
+    assert step.frame.k == 9 and step.frame.slot == 4
+    assert step.frame.emulation.episode_seed == 7
+    assert frame_position(step.frame) == (3.5, -1.0)
+    decoded = decode_frame_latent(step.frame, stack.codec, stack.dtype, 1, 127)
     expected = stack.codec.decode(stack.codec.encode(x, 9), 9)
     np.testing.assert_allclose(decoded, expected, atol=1e-6)
-    assert frame_goal(step.frame) == pytest.approx(goal)
+    assert frame_goal(step.frame, "front") == pytest.approx(goal)
+    b = stack.binding("t" * 32, "p")  # the session fields travel once, with the stream
+    assert (b.role, b.codec_id, b.codec_version, b.dtype) == (
+        "front",
+        stack.codec.codec_id,
+        stack.codec.version,
+        stack.dtype,
+    )
     # more components -> more bits on the uplink
     big = stack.frame(x, k=100, **kw)
     assert len(big.payload) - len(step.frame.payload) == 91 * 4
@@ -54,10 +62,8 @@ def test_step_builds_a_frame_the_edge_decodes(stand_in_models: Path, scan: np.nd
 def test_rear_sends_no_goal_and_codec_mismatch_is_refused(stand_in_models: Path) -> None:
     stack = _stack(stand_in_models, "rear")
     x = np.full(128, 0.5, np.float32)
-    f = stack.frame(
-        x, k=3, token="t" * 32, pair_id="p", slot=0, goal=(1, 2, 3), scan_time_s=0, episode_seed=0
-    )
-    assert not f.HasField("goal")
+    f = stack.frame(x, k=3, slot=0, goal=(1, 2, 3), episode_seed=0)
+    assert len(f.goal) == 0
     stack.check_codec("lsa", stack.codec.version)
     with pytest.raises(CodecMismatchError, match="ship the same models"):
         stack.check_codec("lsa", "0" * 16)

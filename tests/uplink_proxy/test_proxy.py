@@ -18,36 +18,47 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from ugvedge.channel import ShannonChannel, episode_channel
-from ugvedge.codec import LsaCodec
 from ugvedge.config import Settings, load_settings
-from ugvedge.frames import build_uplink_frame, frame_bits
+from ugvedge.frames import (
+    MD_PAIR,
+    MD_ROLE,
+    MD_TOKEN,
+    StreamBinding,
+    build_uplink_frame,
+    frame_bits,
+    frame_position,
+)
 from ugvedge.v1 import common_pb2, edge_pb2, edge_pb2_grpc
 from uplink_proxy.hold import now
 from uplink_proxy.server import SERVICE_NAME, RunningProxy, start_proxy_server
 from uplink_proxy.servicer import ForwardRecord
 from uplink_proxy.sink import Received, RecordingSink, start_sink
 
-CODEC = LsaCodec.fit(np.random.default_rng(5).random((300, 128)).astype(np.float32))
 TOKEN = secrets.token_urlsafe(24)
 
 
 def settings(channel: dict[str, Any] | None = None, **service: Any) -> Settings:
-    return load_settings(overrides={"channel": channel or {}, "service": service})
+    """The tests' settings; the gain mode is explicit (levels: the paper's i.i.d. draw over
+    levels_db, whose slots ``slots_with_gain`` picks) unless ``channel`` names another."""
+    return load_settings(
+        overrides={"channel": {"mode": "levels", **(channel or {})}, "service": service}
+    )
 
 
-def frame(pair: str, role: str, slot: int, k: int = 127, token: str = TOKEN):
+def binding(pair: str, role: str, token: str = TOKEN) -> StreamBinding:
+    """What a UGV binds its Control stream with (the sink checks no codec)."""
+    return StreamBinding(token, pair, role, "lsa", "test-basis", "float32")
+
+
+def frame(role: str, slot: int, k: int = 127, position: tuple[float, float] | None = None):
     return build_uplink_frame(
-        token=token,
-        pair_id=pair,
         role=role,
         slot=slot,
         latent_z=np.linspace(-1, 1, k, dtype=np.float32),
-        k=k,
-        codec=CODEC,
         dtype="float32",
         goal=(5.0, 0.2, -0.1) if role == "front" else None,
-        scan_time_s=slot * 0.1,
         episode_seed=0,  # the proxy runs episode_channel(s.channel, 0) for these frames
+        position_xy=position,
     )
 
 
@@ -81,6 +92,10 @@ class Stack:
         self.stub = edge_pb2_grpc.EdgeOffloadStub(self.channel)
         return self
 
+    def control(self, pair: str, role: str, token: str = TOKEN, **kwargs: Any) -> Any:
+        """A Control stream to the proxy bound to ``pair``/``role`` (its metadata)."""
+        return self.stub.Control(metadata=binding(pair, role, token).metadata(), **kwargs)
+
     async def __aexit__(self, *exc: object) -> None:
         await self.channel.close()
         await self.proxy.stop(0)
@@ -94,12 +109,11 @@ class Stack:
         ]
         return r
 
-    def received(self, pair: str, role: str, slot: int):
-        role_enum = common_pb2.ROLE_FRONT if role == "front" else common_pb2.ROLE_REAR
+    def received(self, pair: str, role: str, slot: int) -> Received:
+        """The frame the sink got on a stream whose binding (as the proxy forwarded it) names
+        ``pair``/``role``."""
         (r,) = [
-            r
-            for r in self.sink.received
-            if (r.frame.pair_id, r.frame.role, r.frame.slot) == (pair, role_enum, slot)
+            r for r in self.sink.received if (r.pair_id, r.role, r.frame.slot) == (pair, role, slot)
         ]
         return r
 
@@ -114,11 +128,11 @@ def test_hold_matches_t_up_and_stamp_is_exact() -> None:
 
     async def scenario() -> None:
         async with Stack(s) as st:
-            call = st.stub.Control()
+            call = st.control("pair-a", "front")
             sent = {}
             for i, slot in enumerate(range(0, 28)):
                 k = [1, 8, 32, 64, 127][i % 5]
-                f = frame("pair-a", "front", slot, k)
+                f = frame("front", slot, k)
                 sent[slot] = f
                 await call.write(f)
                 down = await call.read()  # one frame per slot, as a UGV does
@@ -132,6 +146,8 @@ def test_hold_matches_t_up_and_stamp_is_exact() -> None:
 
             ref = ShannonChannel(episode_channel(s.channel, 0), "pair-a")
             errors = []
+            # every frame reached the sink on a stream bound as the client bound it
+            assert {(r.pair_id, r.role) for r in st.sink.received} == {("pair-a", "front")}
             for slot, f in sent.items():
                 got = st.received("pair-a", "front", slot)
                 stamp = got.frame.channel
@@ -166,10 +182,10 @@ def test_order_is_kept_within_a_stream() -> None:
 
     async def scenario() -> None:
         async with Stack(s) as st:
-            call = st.stub.Control()
+            call = st.control("pair-o", "rear")
             order = [slow, *fast]
             for slot in order:  # back to back: the fast ones arrive while the slow one is held
-                await call.write(frame("pair-o", "rear", slot))
+                await call.write(frame("rear", slot))
             for _ in order:
                 await call.read()
             await call.done_writing()
@@ -192,10 +208,10 @@ def test_streams_do_not_block_each_other() -> None:
 
     async def scenario() -> None:
         async with Stack(s) as st:
-            c1, c2 = st.stub.Control(), st.stub.Control()
-            await c1.write(frame("pair-1", "front", slow))
+            c1, c2 = st.control("pair-1", "front"), st.control("pair-2", "front")
+            await c1.write(frame("front", slow))
             await asyncio.sleep(0.005)  # stream 1's frame is now on hold
-            await c2.write(frame("pair-2", "front", fast))
+            await c2.write(frame("front", fast))
             d2 = await c2.read()
             t_d2 = now()
             d1 = await c1.read()
@@ -227,9 +243,9 @@ def test_downlink_passes_undelayed_while_an_uplink_frame_is_held() -> None:
     async def scenario() -> None:
         sink = TimedSink()
         async with Stack(s, sink) as st:
-            call = st.stub.Control()
-            await call.write(frame("pair-d", "front", fast))
-            await call.write(frame("pair-d", "front", slow))  # held ~0.18 s behind the fast one
+            call = st.control("pair-d", "front")
+            await call.write(frame("front", fast))
+            await call.write(frame("front", slow))  # held ~0.18 s behind the fast one
             down = await call.read()
             t = now()
             assert down.slot == fast
@@ -250,10 +266,10 @@ def test_loss_drops_exactly_the_channels_lost_frames() -> None:
 
     async def scenario() -> None:
         async with Stack(s) as st:
-            call = st.stub.Control()
+            call = st.control("pair-l", "rear")
             sent_bits = 0
             for slot in range(40):
-                f = frame("pair-l", "rear", slot, k=1 + slot)
+                f = frame("rear", slot, k=1 + slot)
                 sent_bits += frame_bits(f) if slot in expected else 0
                 await call.write(f)
             await call.done_writing()
@@ -288,11 +304,11 @@ def test_client_outrunning_its_holds_is_refused() -> None:
 
     async def scenario() -> None:
         async with Stack(s) as st:
-            call = st.stub.Control()
+            call = st.control("pair-q", "front")
             # one frame on hold + 3 queued; the 5th is one too many (the last write, so the
             # client never writes into a stream the proxy already ended)
             for slot in range(5):
-                await call.write(frame("pair-q", "front", slot))
+                await call.write(frame("front", slot))
                 await asyncio.sleep(0.01)
             with pytest.raises(grpc.aio.AioRpcError):
                 await call.read()
@@ -302,18 +318,90 @@ def test_client_outrunning_its_holds_is_refused() -> None:
     run(scenario())
 
 
-def test_frame_without_role_is_refused_with_invalid_argument() -> None:
+class CountingSink(RecordingSink):
+    """Counts the Control streams that reach the upstream."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.streams = 0
+
+    async def Control(self, request_iterator, context):  # noqa: N802
+        self.streams += 1
+        async for downlink in super().Control(request_iterator, context):
+            yield downlink
+
+
+def test_stream_that_binds_no_uplink_is_refused_by_the_proxy() -> None:
+    """A Control stream whose metadata names no session token, no pair or no valid role is
+    refused by the proxy itself when it opens (no frame needed, nothing forwarded): the
+    channel of a frame is (pair, role), and both come from the binding."""
+    good = dict(binding("pair-x", "rear").metadata())
+
+    def without(key: str) -> dict[str, str]:
+        return {k: v for k, v in good.items() if k != key}
+
+    no_pair = "proxy: the Control stream's metadata has no 'ugvedge-pair'"
+    bad_role = "proxy: metadata 'ugvedge-role' must be one of ('front', 'rear'), got "
+    no_token = "proxy: the Control stream's metadata carries no 'ugvedge-session'"
+    invalid, unauth = grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.UNAUTHENTICATED
+    cases = [
+        (without(MD_PAIR), invalid, no_pair),
+        ({**good, MD_PAIR: ""}, invalid, no_pair),
+        (without(MD_ROLE), invalid, bad_role + "''"),
+        ({**good, MD_ROLE: "ROLE_REAR"}, invalid, bad_role + "'ROLE_REAR'"),
+        (without(MD_TOKEN), unauth, no_token),
+        ({}, unauth, no_token),  # no binding at all
+    ]
+
     async def scenario() -> None:
-        async with Stack(settings()) as st:
-            call = st.stub.Control()
-            f = frame("pair-x", "rear", 1)
-            f.role = common_pb2.ROLE_UNSPECIFIED
-            await call.write(f)
+        sink = CountingSink()
+        async with Stack(settings(), sink) as st:
+            for md, code, details in cases:
+                call = st.stub.Control(metadata=tuple(md.items()))
+                with pytest.raises(grpc.aio.AioRpcError) as info:
+                    await call.read()  # refused at stream open, before any frame
+                assert info.value.code() == code, md
+                assert info.value.details().startswith(details), info.value.details()
+            assert sink.streams == 0 and sink.received == []
+            assert st.proxy.metrics.frames_invalid._value.get() == len(cases)
+            # the proxy lives on, and a bound stream reaches the sink with its binding
+            call = st.control("pair-x", "rear")
+            await call.write(frame("rear", 1))
+            assert (await call.read()).slot == 1
+            await call.done_writing()
+            assert sink.streams == 1
+            assert st.received("pair-x", "rear", 1).frame.k == 127
+
+    run(scenario())
+
+
+def test_rayleigh_frames_are_sampled_at_their_position_and_refused_without_one() -> None:
+    s = settings({"mode": "rayleigh"})
+    ref = ShannonChannel(episode_channel(s.channel, 0), "pair-r")
+    places = [(10.0, 7.0), (12.5, 6.0), (8.0, 9.5)]  # near the access point: short holds
+
+    async def scenario() -> None:
+        async with Stack(s) as st:
+            call = st.control("pair-r", "front")
+            for slot, pos in enumerate(places):
+                await call.write(frame("front", slot, k=8, position=pos))
+                assert (await call.read()).slot == slot
+                got = st.received("pair-r", "front", slot)
+                assert got.frame.channel.gain_db == ref.gain_db("front", slot, pos)
+                bits = got.frame.channel.bits_on_air
+                assert bits == frame_bits(frame("front", slot, k=8))  # the position is not N_b
+                assert got.frame.channel.t_up_s == pytest.approx(
+                    ref.t_up_s(bits, got.frame.channel.gain_db), rel=1e-12
+                )
+                assert frame_position(got.frame) == pos  # passed on untouched
+            await call.write(frame("front", len(places), k=8))  # no position
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 await call.read()
             assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-            assert info.value.details().startswith("proxy: role must be")
-            assert st.sink.received == []
+            assert info.value.details().startswith(
+                "proxy: rayleigh channel mode needs the UGV's position"
+            )
+            assert len(st.sink.received) == len(places)
 
     run(scenario())
 
@@ -341,11 +429,18 @@ class StrictSink(RecordingSink):
         return edge_pb2.EpisodeAck(episode_id=1000 + request.seed)
 
     async def Control(self, request_iterator, context):  # noqa: N802
+        b = StreamBinding.from_metadata(context.invocation_metadata())  # as the proxy passed it
+        if b.token == "bad":
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "unknown session token")
+        last = -1
         try:
             async for f in request_iterator:
-                if f.session_token == "bad":
-                    await context.abort(grpc.StatusCode.UNAUTHENTICATED, "unknown session token")
-                self.received.append(Received(f, now()))
+                if f.slot <= last:
+                    await context.abort(
+                        grpc.StatusCode.FAILED_PRECONDITION, f"slot {f.slot} is not after {last}"
+                    )
+                last = f.slot
+                self.received.append(Received(f, now(), b.pair_id, b.role))
                 yield self.answer(f)
             # grpc.aio shows a cancel as EOF first, then cancels the handler: linger to see it
             await asyncio.sleep(2.0)
@@ -364,7 +459,7 @@ def test_bytes_that_are_no_message_get_invalid_argument_from_the_proxy() -> None
                 request_serializer=lambda b: b,
                 response_deserializer=edge_pb2.Downlink.FromString,
             )
-            call = raw_control()
+            call = raw_control(metadata=binding("pair-x", "rear").metadata())  # a bound stream
             await call.write(b"\xff\xff\xff")  # a truncated varint field
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 await call.read()
@@ -416,14 +511,24 @@ def test_upstream_control_error_reaches_the_client_with_its_status() -> None:
 
     async def scenario() -> None:
         async with Stack(s, StrictSink()) as st:
-            call = st.stub.Control()
-            await call.write(frame("pair-e", "front", 0))
+            # refused mid-stream, on a frame
+            call = st.control("pair-e", "front")
+            await call.write(frame("front", 0))
             assert (await call.read()).slot == 0
-            await call.write(frame("pair-e", "front", 1, token="bad"))
+            await call.write(frame("front", 0))  # a replayed slot
+            with pytest.raises(grpc.aio.AioRpcError) as info:
+                await call.read()
+            assert info.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+            assert info.value.details() == "slot 0 is not after 0"
+            # refused at stream open, on the binding the proxy forwarded
+            call = st.control("pair-e", "front", token="bad")
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 await call.read()
             assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
             assert info.value.details() == "unknown session token"
+            assert [(r.pair_id, r.role, r.frame.slot) for r in st.sink.received] == [
+                ("pair-e", "front", 0)
+            ]
 
     run(scenario())
 
@@ -434,8 +539,8 @@ def test_client_cancel_cancels_the_upstream_stream() -> None:
     async def scenario() -> None:
         sink = StrictSink()
         async with Stack(s, sink) as st:
-            call = st.stub.Control()
-            await call.write(frame("pair-c", "rear", 0))
+            call = st.control("pair-c", "rear")
+            await call.write(frame("rear", 0))
             await call.read()
             assert not sink.cancelled.is_set()
             call.cancel()
@@ -461,8 +566,8 @@ def test_edge_down_reads_unavailable_and_health_is_served() -> None:
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 await st.stub.Join(edge_pb2.JoinRequest(pair_id="p"), timeout=5)
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
-            call = st.stub.Control(timeout=5)
-            await call.write(frame("p", "front", 0))
+            call = st.control("p", "front", timeout=5)
+            await call.write(frame("front", 0))
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 await call.read()
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
@@ -479,15 +584,15 @@ def test_a_bug_in_a_stream_task_ends_that_stream_with_internal() -> None:
     async def scenario() -> None:
         async with Stack(s) as st:
             st.proxy.servicer.on_forward = broken
-            call = st.stub.Control()
-            await call.write(frame("pair-b", "front", 0))
+            call = st.control("pair-b", "front")
+            await call.write(frame("front", 0))
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 async for _ in call:
                     pass
             assert info.value.code() == grpc.StatusCode.INTERNAL
             st.proxy.servicer.on_forward = st.records.append  # the server itself lives on
-            call = st.stub.Control()
-            await call.write(frame("pair-b", "front", 1))
+            call = st.control("pair-b", "front")
+            await call.write(frame("front", 1))
             assert (await call.read()).slot == 1
             await call.done_writing()
 

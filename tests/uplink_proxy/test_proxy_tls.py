@@ -59,8 +59,8 @@ def test_ugv_link_through_tls_proxy_to_tls_edge(tmp_path, tls_files) -> None:
             try:
                 reply = await link.connect()
                 x = np.zeros(stack.codec.latent_dim, np.float32)
-                frame = stack.frame(x, k=5, token=link.token, pair_id="p", slot=0, goal=None,
-                                    scan_time_s=0.0, episode_seed=0)  # fmt: skip
+                # a lean frame: the session is bound by link.connect (the stream's metadata)
+                frame = stack.frame(x, k=5, slot=0, goal=None, episode_seed=0)
                 await link.send(frame)
                 dl = await link.answer(0, 10.0)  # deadline path: the front never comes
                 return reply.initial_k, dl.slot == 0 and dl.t_up_s > 0

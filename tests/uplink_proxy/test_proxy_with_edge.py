@@ -12,7 +12,7 @@ import pytest
 
 from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.config import Settings, load_settings
-from ugvedge.frames import build_uplink_frame, frame_bits, role_to_proto
+from ugvedge.frames import StreamBinding, build_uplink_frame, frame_bits, role_to_proto
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.server import start_proxy_server
 
@@ -45,13 +45,17 @@ def proxy_settings() -> Settings:
     return load_settings(overrides={"channel": {"seed": 3}})
 
 
-def _frame(edge: Any, token: str, pair: str, role: str, slot: int, k: int):
+def _binding(edge: Any, token: str, pair: str, role: str) -> StreamBinding:
+    """The binding a UGV opens its Control stream with: its session and the edge's codec."""
     codec = edge.server.service.codecs[role]
+    return StreamBinding(token, pair, role, codec.codec_id, codec.version, "float32")
+
+
+def _frame(role: str, slot: int, k: int):
     z = np.random.default_rng([slot, k]).normal(size=k).astype(np.float32)
     return build_uplink_frame(
-        token=token, pair_id=pair, role=role, slot=slot, latent_z=z, k=k, codec=codec,
-        dtype="float32", goal=GOAL if role == "front" else None, scan_time_s=slot * 0.1,
-        episode_seed=SEED,
+        role=role, slot=slot, latent_z=z, dtype="float32",
+        goal=GOAL if role == "front" else None, episode_seed=SEED,
     )  # fmt: skip
 
 
@@ -81,12 +85,15 @@ def test_slots_flow_through_the_proxy_and_the_edge_echoes_the_stamp(edge: Any) -
                 )
                 tokens[role] = r.session_token
                 assert r.initial_k > 0 and r.strategy == "fixed:12"
-            calls = {role: stub.Control() for role in tokens}
+            calls = {
+                role: stub.Control(metadata=_binding(edge, tok, "pair-px", role).metadata())
+                for role, tok in tokens.items()
+            }
             k = 20
             for slot in range(4):
                 sent = {}
                 for role, call in calls.items():
-                    sent[role] = _frame(edge, tokens[role], "pair-px", role, slot, k)
+                    sent[role] = _frame(role, slot, k)
                     await call.write(sent[role])
                 for role, call in calls.items():
                     down = await call.read()
@@ -97,14 +104,21 @@ def test_slots_flow_through_the_proxy_and_the_edge_echoes_the_stamp(edge: Any) -
                     assert down.next_k == 12
                 k = 12
 
-            # An edge refusal reaches the client with the edge's own status and details.
-            bad = _frame(edge, "x" * 32, "pair-px", "front", 9, 12)
-            via = stub.Control()
-            await via.write(bad)
-            got = await _error(via.read())
-            raw = edge_pb2_grpc.EdgeOffloadStub(direct).Control()
-            await raw.write(bad)
-            assert got == await _error(raw.read())
+            # An edge refusal of a stream's binding (which the proxy forwards as it got it)
+            # reaches the client with the edge's own status and details: an unknown token, and
+            # a token whose session is another role's than the stream claims.
+            refused = {
+                grpc.StatusCode.UNAUTHENTICATED: _binding(edge, "x" * 32, "pair-px", "front"),
+                grpc.StatusCode.PERMISSION_DENIED: _binding(
+                    edge, tokens["front"], "pair-px", "rear"
+                ),
+            }
+            for code, bad in refused.items():
+                via = stub.Control(metadata=bad.metadata())
+                got = await _error(via.read())
+                raw = edge_pb2_grpc.EdgeOffloadStub(direct).Control(metadata=bad.metadata())
+                assert got == await _error(raw.read())
+                assert got[0] == code and not got[1].startswith("proxy:")
 
             report = edge_pb2.EpisodeReport(session_token=tokens["front"], pair_id="pair-px",
                                             seed=200_001, outcome="success", reason="success",

@@ -24,17 +24,19 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17ugvedge/v1/common.proto\x12\nugvedge.v1\"4\n\x07\x43ommand\x12\x12\n\nlinear_mps\x18\x01 \x01(\x01\x12\x15\n\rangular_radps\x18\x02 \x01(\x01\"P\n\nGoalVector\x12\x12\n\ndistance_m\x18\x01 \x01(\x02\x12\x13\n\x0b\x62\x65\x61ring_rad\x18\x02 \x01(\x02\x12\x19\n\x11heading_error_rad\x18\x03 \x01(\x02*;\n\x04Role\x12\x14\n\x10ROLE_UNSPECIFIED\x10\x00\x12\x0e\n\nROLE_FRONT\x10\x01\x12\r\n\tROLE_REAR\x10\x02\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17ugvedge/v1/common.proto\x12\nugvedge.v1\"4\n\x07\x43ommand\x12\x12\n\nlinear_mps\x18\x01 \x01(\x01\x12\x15\n\rangular_radps\x18\x02 \x01(\x01\"P\n\nGoalVector\x12\x12\n\ndistance_m\x18\x01 \x01(\x02\x12\x13\n\x0b\x62\x65\x61ring_rad\x18\x02 \x01(\x02\x12\x19\n\x11heading_error_rad\x18\x03 \x01(\x02\"$\n\x08Position\x12\x0b\n\x03x_m\x18\x01 \x01(\x01\x12\x0b\n\x03y_m\x18\x02 \x01(\x01*;\n\x04Role\x12\x14\n\x10ROLE_UNSPECIFIED\x10\x00\x12\x0e\n\nROLE_FRONT\x10\x01\x12\r\n\tROLE_REAR\x10\x02\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'ugvedge.v1.common_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_ROLE']._serialized_start=175
-  _globals['_ROLE']._serialized_end=234
+  _globals['_ROLE']._serialized_start=213
+  _globals['_ROLE']._serialized_end=272
   _globals['_COMMAND']._serialized_start=39
   _globals['_COMMAND']._serialized_end=91
   _globals['_GOALVECTOR']._serialized_start=93
   _globals['_GOALVECTOR']._serialized_end=173
+  _globals['_POSITION']._serialized_start=175
+  _globals['_POSITION']._serialized_end=211
 # @@protoc_insertion_point(module_scope)

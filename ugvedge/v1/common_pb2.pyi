@@ -31,3 +31,11 @@ class GoalVector(_message.Message):
     bearing_rad: float
     heading_error_rad: float
     def __init__(self, distance_m: _Optional[float] = ..., bearing_rad: _Optional[float] = ..., heading_error_rad: _Optional[float] = ...) -> None: ...
+
+class Position(_message.Message):
+    __slots__ = ("x_m", "y_m")
+    X_M_FIELD_NUMBER: _ClassVar[int]
+    Y_M_FIELD_NUMBER: _ClassVar[int]
+    x_m: float
+    y_m: float
+    def __init__(self, x_m: _Optional[float] = ..., y_m: _Optional[float] = ...) -> None: ...

@@ -25,15 +25,13 @@ _sym_db = _symbol_database.Default()
 from ugvedge.v1 import common_pb2 as ugvedge_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15ugvedge/v1/edge.proto\x12\nugvedge.v1\x1a\x17ugvedge/v1/common.proto\"o\n\x0bJoinRequest\x12\x0f\n\x07pair_id\x18\x01 \x01(\t\x12\x1e\n\x04role\x18\x02 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x16\n\x0e\x63lient_version\x18\x03 \x01(\t\x12\x17\n\x0f\x65ncoder_version\x18\x04 \x01(\t\"\x84\x01\n\tJoinReply\x12\x15\n\rsession_token\x18\x01 \x01(\t\x12\x10\n\x08\x63odec_id\x18\x02 \x01(\t\x12\x15\n\rcodec_version\x18\x03 \x01(\t\x12\x11\n\tinitial_k\x18\x04 \x01(\r\x12\x10\n\x08strategy\x18\x05 \x01(\t\x12\x12\n\nlatent_dim\x18\x06 \x01(\r\"V\n\x0c\x43hannelStamp\x12\x0f\n\x07gain_db\x18\x01 \x01(\x01\x12\x10\n\x08rate_bps\x18\x02 \x01(\x01\x12\x13\n\x0b\x62its_on_air\x18\x03 \x01(\x04\x12\x0e\n\x06t_up_s\x18\x04 \x01(\x01\"\xcd\x02\n\x0bUplinkFrame\x12\x15\n\rsession_token\x18\x01 \x01(\t\x12\x0f\n\x07pair_id\x18\x02 \x01(\t\x12\x1e\n\x04role\x18\x03 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x0c\n\x04slot\x18\x04 \x01(\x04\x12\t\n\x01k\x18\x05 \x01(\r\x12\x0f\n\x07payload\x18\x06 \x01(\x0c\x12\'\n\x05\x64type\x18\x07 \x01(\x0e\x32\x18.ugvedge.v1.PayloadDtype\x12\x10\n\x08\x63odec_id\x18\x08 \x01(\t\x12\x15\n\rcodec_version\x18\t \x01(\t\x12$\n\x04goal\x18\n \x01(\x0b\x32\x16.ugvedge.v1.GoalVector\x12\x13\n\x0bscan_time_s\x18\x0b \x01(\x01\x12)\n\x07\x63hannel\x18\x0c \x01(\x0b\x32\x18.ugvedge.v1.ChannelStamp\x12\x14\n\x0c\x65pisode_seed\x18\r \x01(\x04\"\x81\x01\n\x08\x44ownlink\x12\x0c\n\x04slot\x18\x01 \x01(\x04\x12$\n\x07\x63ommand\x18\x02 \x01(\x0b\x32\x13.ugvedge.v1.Command\x12\x0e\n\x06next_k\x18\x03 \x01(\r\x12\x0e\n\x06t_up_s\x18\x04 \x01(\x01\x12\x0c\n\x04stop\x18\x05 \x01(\x08\x12\x13\n\x0bstop_reason\x18\x06 \x01(\t\"\x89\x01\n\rEpisodeReport\x12\x15\n\rsession_token\x18\x01 \x01(\t\x12\x0f\n\x07pair_id\x18\x02 \x01(\t\x12\x0c\n\x04seed\x18\x03 \x01(\x04\x12\x0f\n\x07outcome\x18\x04 \x01(\t\x12\x0e\n\x06reason\x18\x05 \x01(\t\x12\r\n\x05slots\x18\x06 \x01(\x04\x12\x12\n\nsim_time_s\x18\x07 \x01(\x01\" \n\nEpisodeAck\x12\x12\n\nepisode_id\x18\x01 \x01(\x04*K\n\x0cPayloadDtype\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x12\x11\n\rDTYPE_FLOAT16\x10\x02\x32\xc7\x01\n\x0b\x45\x64geOffload\x12\x36\n\x04Join\x12\x17.ugvedge.v1.JoinRequest\x1a\x15.ugvedge.v1.JoinReply\x12<\n\x07\x43ontrol\x12\x17.ugvedge.v1.UplinkFrame\x1a\x14.ugvedge.v1.Downlink(\x01\x30\x01\x12\x42\n\rReportEpisode\x12\x19.ugvedge.v1.EpisodeReport\x1a\x16.ugvedge.v1.EpisodeAckb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15ugvedge/v1/edge.proto\x12\nugvedge.v1\x1a\x17ugvedge/v1/common.proto\"o\n\x0bJoinRequest\x12\x0f\n\x07pair_id\x18\x01 \x01(\t\x12\x1e\n\x04role\x18\x02 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x16\n\x0e\x63lient_version\x18\x03 \x01(\t\x12\x17\n\x0f\x65ncoder_version\x18\x04 \x01(\t\"\x84\x01\n\tJoinReply\x12\x15\n\rsession_token\x18\x01 \x01(\t\x12\x10\n\x08\x63odec_id\x18\x02 \x01(\t\x12\x15\n\rcodec_version\x18\x03 \x01(\t\x12\x11\n\tinitial_k\x18\x04 \x01(\r\x12\x10\n\x08strategy\x18\x05 \x01(\t\x12\x12\n\nlatent_dim\x18\x06 \x01(\r\"V\n\x0c\x43hannelStamp\x12\x0f\n\x07gain_db\x18\x01 \x01(\x01\x12\x10\n\x08rate_bps\x18\x02 \x01(\x01\x12\x13\n\x0b\x62its_on_air\x18\x03 \x01(\x04\x12\x0e\n\x06t_up_s\x18\x04 \x01(\x01\"\x9a\x01\n\x0bUplinkFrame\x12\x0c\n\x04slot\x18\x01 \x01(\x04\x12\t\n\x01k\x18\x02 \x01(\r\x12\x0f\n\x07payload\x18\x03 \x01(\x0c\x12\x0c\n\x04goal\x18\x04 \x03(\x02\x12)\n\x07\x63hannel\x18\x0e \x01(\x0b\x32\x18.ugvedge.v1.ChannelStamp\x12(\n\temulation\x18\x0f \x01(\x0b\x32\x15.ugvedge.v1.Emulation\"I\n\tEmulation\x12\x14\n\x0c\x65pisode_seed\x18\x01 \x01(\x04\x12&\n\x08position\x18\x02 \x01(\x0b\x32\x14.ugvedge.v1.Position\"\x81\x01\n\x08\x44ownlink\x12\x0c\n\x04slot\x18\x01 \x01(\x04\x12$\n\x07\x63ommand\x18\x02 \x01(\x0b\x32\x13.ugvedge.v1.Command\x12\x0e\n\x06next_k\x18\x03 \x01(\r\x12\x0e\n\x06t_up_s\x18\x04 \x01(\x01\x12\x0c\n\x04stop\x18\x05 \x01(\x08\x12\x13\n\x0bstop_reason\x18\x06 \x01(\t\"\x89\x01\n\rEpisodeReport\x12\x15\n\rsession_token\x18\x01 \x01(\t\x12\x0f\n\x07pair_id\x18\x02 \x01(\t\x12\x0c\n\x04seed\x18\x03 \x01(\x04\x12\x0f\n\x07outcome\x18\x04 \x01(\t\x12\x0e\n\x06reason\x18\x05 \x01(\t\x12\r\n\x05slots\x18\x06 \x01(\x04\x12\x12\n\nsim_time_s\x18\x07 \x01(\x01\" \n\nEpisodeAck\x12\x12\n\nepisode_id\x18\x01 \x01(\x04\x32\xc7\x01\n\x0b\x45\x64geOffload\x12\x36\n\x04Join\x12\x17.ugvedge.v1.JoinRequest\x1a\x15.ugvedge.v1.JoinReply\x12<\n\x07\x43ontrol\x12\x17.ugvedge.v1.UplinkFrame\x1a\x14.ugvedge.v1.Downlink(\x01\x30\x01\x12\x42\n\rReportEpisode\x12\x19.ugvedge.v1.EpisodeReport\x1a\x16.ugvedge.v1.EpisodeAckb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'ugvedge.v1.edge_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_PAYLOADDTYPE']._serialized_start=1040
-  _globals['_PAYLOADDTYPE']._serialized_end=1115
   _globals['_JOINREQUEST']._serialized_start=62
   _globals['_JOINREQUEST']._serialized_end=173
   _globals['_JOINREPLY']._serialized_start=176
@@ -41,13 +39,15 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_CHANNELSTAMP']._serialized_start=310
   _globals['_CHANNELSTAMP']._serialized_end=396
   _globals['_UPLINKFRAME']._serialized_start=399
-  _globals['_UPLINKFRAME']._serialized_end=732
-  _globals['_DOWNLINK']._serialized_start=735
-  _globals['_DOWNLINK']._serialized_end=864
-  _globals['_EPISODEREPORT']._serialized_start=867
-  _globals['_EPISODEREPORT']._serialized_end=1004
-  _globals['_EPISODEACK']._serialized_start=1006
-  _globals['_EPISODEACK']._serialized_end=1038
-  _globals['_EDGEOFFLOAD']._serialized_start=1118
-  _globals['_EDGEOFFLOAD']._serialized_end=1317
+  _globals['_UPLINKFRAME']._serialized_end=553
+  _globals['_EMULATION']._serialized_start=555
+  _globals['_EMULATION']._serialized_end=628
+  _globals['_DOWNLINK']._serialized_start=631
+  _globals['_DOWNLINK']._serialized_end=760
+  _globals['_EPISODEREPORT']._serialized_start=763
+  _globals['_EPISODEREPORT']._serialized_end=900
+  _globals['_EPISODEACK']._serialized_start=902
+  _globals['_EPISODEACK']._serialized_end=934
+  _globals['_EDGEOFFLOAD']._serialized_start=937
+  _globals['_EDGEOFFLOAD']._serialized_end=1136
 # @@protoc_insertion_point(module_scope)

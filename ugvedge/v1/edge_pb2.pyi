@@ -1,20 +1,11 @@
 from ugvedge.v1 import common_pb2 as _common_pb2
-from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
-
-class PayloadDtype(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
-    __slots__ = ()
-    DTYPE_UNSPECIFIED: _ClassVar[PayloadDtype]
-    DTYPE_FLOAT32: _ClassVar[PayloadDtype]
-    DTYPE_FLOAT16: _ClassVar[PayloadDtype]
-DTYPE_UNSPECIFIED: PayloadDtype
-DTYPE_FLOAT32: PayloadDtype
-DTYPE_FLOAT16: PayloadDtype
 
 class JoinRequest(_message.Message):
     __slots__ = ("pair_id", "role", "client_version", "encoder_version")
@@ -57,34 +48,28 @@ class ChannelStamp(_message.Message):
     def __init__(self, gain_db: _Optional[float] = ..., rate_bps: _Optional[float] = ..., bits_on_air: _Optional[int] = ..., t_up_s: _Optional[float] = ...) -> None: ...
 
 class UplinkFrame(_message.Message):
-    __slots__ = ("session_token", "pair_id", "role", "slot", "k", "payload", "dtype", "codec_id", "codec_version", "goal", "scan_time_s", "channel", "episode_seed")
-    SESSION_TOKEN_FIELD_NUMBER: _ClassVar[int]
-    PAIR_ID_FIELD_NUMBER: _ClassVar[int]
-    ROLE_FIELD_NUMBER: _ClassVar[int]
+    __slots__ = ("slot", "k", "payload", "goal", "channel", "emulation")
     SLOT_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     PAYLOAD_FIELD_NUMBER: _ClassVar[int]
-    DTYPE_FIELD_NUMBER: _ClassVar[int]
-    CODEC_ID_FIELD_NUMBER: _ClassVar[int]
-    CODEC_VERSION_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
-    SCAN_TIME_S_FIELD_NUMBER: _ClassVar[int]
     CHANNEL_FIELD_NUMBER: _ClassVar[int]
-    EPISODE_SEED_FIELD_NUMBER: _ClassVar[int]
-    session_token: str
-    pair_id: str
-    role: _common_pb2.Role
+    EMULATION_FIELD_NUMBER: _ClassVar[int]
     slot: int
     k: int
     payload: bytes
-    dtype: PayloadDtype
-    codec_id: str
-    codec_version: str
-    goal: _common_pb2.GoalVector
-    scan_time_s: float
+    goal: _containers.RepeatedScalarFieldContainer[float]
     channel: ChannelStamp
+    emulation: Emulation
+    def __init__(self, slot: _Optional[int] = ..., k: _Optional[int] = ..., payload: _Optional[bytes] = ..., goal: _Optional[_Iterable[float]] = ..., channel: _Optional[_Union[ChannelStamp, _Mapping]] = ..., emulation: _Optional[_Union[Emulation, _Mapping]] = ...) -> None: ...
+
+class Emulation(_message.Message):
+    __slots__ = ("episode_seed", "position")
+    EPISODE_SEED_FIELD_NUMBER: _ClassVar[int]
+    POSITION_FIELD_NUMBER: _ClassVar[int]
     episode_seed: int
-    def __init__(self, session_token: _Optional[str] = ..., pair_id: _Optional[str] = ..., role: _Optional[_Union[_common_pb2.Role, str]] = ..., slot: _Optional[int] = ..., k: _Optional[int] = ..., payload: _Optional[bytes] = ..., dtype: _Optional[_Union[PayloadDtype, str]] = ..., codec_id: _Optional[str] = ..., codec_version: _Optional[str] = ..., goal: _Optional[_Union[_common_pb2.GoalVector, _Mapping]] = ..., scan_time_s: _Optional[float] = ..., channel: _Optional[_Union[ChannelStamp, _Mapping]] = ..., episode_seed: _Optional[int] = ...) -> None: ...
+    position: _common_pb2.Position
+    def __init__(self, episode_seed: _Optional[int] = ..., position: _Optional[_Union[_common_pb2.Position, _Mapping]] = ...) -> None: ...
 
 class Downlink(_message.Message):
     __slots__ = ("slot", "command", "next_k", "t_up_s", "stop", "stop_reason")

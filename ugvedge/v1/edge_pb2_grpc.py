@@ -55,14 +55,16 @@ class EdgeOffloadServicer:
     """Missing associated documentation comment in .proto file."""
 
     def Join(self, request, context):
-        """Opens a session for one (pair, role); returns the token every frame must carry.
+        """Opens a session for one (pair, role); returns the token a Control stream is bound with.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Control(self, request_iterator, context):
-        """One uplink frame per slot in, one downlink per slot out.
+        """One uplink frame per slot in, one downlink per slot out. The stream's metadata binds it to
+        a session: ugvedge-session, ugvedge-pair, ugvedge-role, ugvedge-codec,
+        ugvedge-codec-version, ugvedge-dtype (ugvedge.frames.StreamBinding).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

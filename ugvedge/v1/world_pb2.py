@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from ugvedge.v1 import common_pb2 as ugvedge_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16ugvedge/v1/world.proto\x12\nugvedge.v1\x1a\x17ugvedge/v1/common.proto\"\x1c\n\x0cResetRequest\x12\x0c\n\x04seed\x18\x01 \x01(\x04\";\n\x0bScanRequest\x12\x1e\n\x04role\x18\x01 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x0c\n\x04slot\x18\x02 \x01(\x04\"w\n\tScanReply\x12\x0c\n\x04slot\x18\x01 \x01(\x04\x12\x12\n\nsim_time_s\x18\x02 \x01(\x01\x12\x12\n\nnum_points\x18\x03 \x01(\r\x12\x0e\n\x06points\x18\x04 \x01(\x0c\x12$\n\x04goal\x18\x05 \x01(\x0b\x32\x16.ugvedge.v1.GoalVector\"y\n\x0c\x44riveRequest\x12\x1e\n\x04role\x18\x01 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x0c\n\x04slot\x18\x02 \x01(\x04\x12$\n\x07\x63ommand\x18\x03 \x01(\x0b\x32\x13.ugvedge.v1.Command\x12\x15\n\rapply_delay_s\x18\x04 \x01(\x01\"[\n\rStatusRequest\x12\x15\n\rwait_for_slot\x18\x01 \x01(\x04\x12\x11\n\ttimeout_s\x18\x02 \x01(\x01\x12\x14\n\x07\x65pisode\x18\x03 \x01(\x04H\x00\x88\x01\x01\x42\n\n\x08_episode\"\x8e\x01\n\x0bWorldStatus\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\x04\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\x0c\n\x04slot\x18\x03 \x01(\x04\x12\x12\n\nsim_time_s\x18\x04 \x01(\x01\x12\x0c\n\x04\x64one\x18\x05 \x01(\x08\x12\x0f\n\x07outcome\x18\x06 \x01(\t\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x0f\n\x07shm_key\x18\x08 \x01(\r2\xf5\x01\n\x05World\x12:\n\x05Reset\x12\x18.ugvedge.v1.ResetRequest\x1a\x17.ugvedge.v1.WorldStatus\x12\x36\n\x04Scan\x12\x17.ugvedge.v1.ScanRequest\x1a\x15.ugvedge.v1.ScanReply\x12:\n\x05\x44rive\x12\x18.ugvedge.v1.DriveRequest\x1a\x17.ugvedge.v1.WorldStatus\x12<\n\x06Status\x12\x19.ugvedge.v1.StatusRequest\x1a\x17.ugvedge.v1.WorldStatusb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16ugvedge/v1/world.proto\x12\nugvedge.v1\x1a\x17ugvedge/v1/common.proto\"\x1c\n\x0cResetRequest\x12\x0c\n\x04seed\x18\x01 \x01(\x04\";\n\x0bScanRequest\x12\x1e\n\x04role\x18\x01 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x0c\n\x04slot\x18\x02 \x01(\x04\"\x9f\x01\n\tScanReply\x12\x0c\n\x04slot\x18\x01 \x01(\x04\x12\x12\n\nsim_time_s\x18\x02 \x01(\x01\x12\x12\n\nnum_points\x18\x03 \x01(\r\x12\x0e\n\x06points\x18\x04 \x01(\x0c\x12$\n\x04goal\x18\x05 \x01(\x0b\x32\x16.ugvedge.v1.GoalVector\x12&\n\x08position\x18\x06 \x01(\x0b\x32\x14.ugvedge.v1.Position\"y\n\x0c\x44riveRequest\x12\x1e\n\x04role\x18\x01 \x01(\x0e\x32\x10.ugvedge.v1.Role\x12\x0c\n\x04slot\x18\x02 \x01(\x04\x12$\n\x07\x63ommand\x18\x03 \x01(\x0b\x32\x13.ugvedge.v1.Command\x12\x15\n\rapply_delay_s\x18\x04 \x01(\x01\"[\n\rStatusRequest\x12\x15\n\rwait_for_slot\x18\x01 \x01(\x04\x12\x11\n\ttimeout_s\x18\x02 \x01(\x01\x12\x14\n\x07\x65pisode\x18\x03 \x01(\x04H\x00\x88\x01\x01\x42\n\n\x08_episode\"\x8e\x01\n\x0bWorldStatus\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\x04\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\x0c\n\x04slot\x18\x03 \x01(\x04\x12\x12\n\nsim_time_s\x18\x04 \x01(\x01\x12\x0c\n\x04\x64one\x18\x05 \x01(\x08\x12\x0f\n\x07outcome\x18\x06 \x01(\t\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x0f\n\x07shm_key\x18\x08 \x01(\r2\xf5\x01\n\x05World\x12:\n\x05Reset\x12\x18.ugvedge.v1.ResetRequest\x1a\x17.ugvedge.v1.WorldStatus\x12\x36\n\x04Scan\x12\x17.ugvedge.v1.ScanRequest\x1a\x15.ugvedge.v1.ScanReply\x12:\n\x05\x44rive\x12\x18.ugvedge.v1.DriveRequest\x1a\x17.ugvedge.v1.WorldStatus\x12<\n\x06Status\x12\x19.ugvedge.v1.StatusRequest\x1a\x17.ugvedge.v1.WorldStatusb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -36,14 +36,14 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_RESETREQUEST']._serialized_end=91
   _globals['_SCANREQUEST']._serialized_start=93
   _globals['_SCANREQUEST']._serialized_end=152
-  _globals['_SCANREPLY']._serialized_start=154
-  _globals['_SCANREPLY']._serialized_end=273
-  _globals['_DRIVEREQUEST']._serialized_start=275
-  _globals['_DRIVEREQUEST']._serialized_end=396
-  _globals['_STATUSREQUEST']._serialized_start=398
-  _globals['_STATUSREQUEST']._serialized_end=489
-  _globals['_WORLDSTATUS']._serialized_start=492
-  _globals['_WORLDSTATUS']._serialized_end=634
-  _globals['_WORLD']._serialized_start=637
-  _globals['_WORLD']._serialized_end=882
+  _globals['_SCANREPLY']._serialized_start=155
+  _globals['_SCANREPLY']._serialized_end=314
+  _globals['_DRIVEREQUEST']._serialized_start=316
+  _globals['_DRIVEREQUEST']._serialized_end=437
+  _globals['_STATUSREQUEST']._serialized_start=439
+  _globals['_STATUSREQUEST']._serialized_end=530
+  _globals['_WORLDSTATUS']._serialized_start=533
+  _globals['_WORLDSTATUS']._serialized_end=675
+  _globals['_WORLD']._serialized_start=678
+  _globals['_WORLD']._serialized_end=923
 # @@protoc_insertion_point(module_scope)

@@ -21,18 +21,20 @@ class ScanRequest(_message.Message):
     def __init__(self, role: _Optional[_Union[_common_pb2.Role, str]] = ..., slot: _Optional[int] = ...) -> None: ...
 
 class ScanReply(_message.Message):
-    __slots__ = ("slot", "sim_time_s", "num_points", "points", "goal")
+    __slots__ = ("slot", "sim_time_s", "num_points", "points", "goal", "position")
     SLOT_FIELD_NUMBER: _ClassVar[int]
     SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
     NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
+    POSITION_FIELD_NUMBER: _ClassVar[int]
     slot: int
     sim_time_s: float
     num_points: int
     points: bytes
     goal: _common_pb2.GoalVector
-    def __init__(self, slot: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., num_points: _Optional[int] = ..., points: _Optional[bytes] = ..., goal: _Optional[_Union[_common_pb2.GoalVector, _Mapping]] = ...) -> None: ...
+    position: _common_pb2.Position
+    def __init__(self, slot: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., num_points: _Optional[int] = ..., points: _Optional[bytes] = ..., goal: _Optional[_Union[_common_pb2.GoalVector, _Mapping]] = ..., position: _Optional[_Union[_common_pb2.Position, _Mapping]] = ...) -> None: ...
 
 class DriveRequest(_message.Message):
     __slots__ = ("role", "slot", "command", "apply_delay_s")

@@ -11,14 +11,20 @@ registered artifact), per scan and role:
 * the 128-d latent of the trained encoder (float32 / float16);
 * the trained LSA codec's k components for k in 1, 19, 22, 64, 127: payload bits (n_b * k, the
   paper's count) and the real serialized ``UplinkFrame`` bits (``ugvedge.frames.frame_bits``:
-  token, pair id, slot, codec id/version, goal vector on the front's frames, ...).
+  slot, k, payload, and the goal vector on the front's frames).
 
 Ratios are bits / raw bits of the same scan (and / the nominal 20,000-point scan).
+
+Frame overhead: ``overhead_bytes_front`` / ``overhead_bytes_rear`` are the most bytes a frame
+spends on anything but its k values, over the reported k and every slot of an episode (the
+slot's varint grows with it). Beside them, ``per_frame_session_overhead_bytes_*``: the same for
+a layout that repeats the session in every frame (token, pair id, role, codec id and version,
+dtype, a double scan time, the goal as a message), computed from protobuf's wire format: what
+binding the session once per stream saves.
 """
 
 from __future__ import annotations
 
-import secrets
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -105,8 +111,6 @@ def bench_bits(
     except ModelArtifactError as exc:
         fail(str(exc))
 
-    token = secrets.token_urlsafe(24)
-    pair_id = "pair-0000"
     rows: dict[str, dict[str, list[float]]] = {}
     extra: dict[str, list[float]] = {}
 
@@ -137,17 +141,7 @@ def bench_bits(
             z = codecs[role].encode(x, k)
             for dtype in ("float32", "float16"):
                 frame = build_uplink_frame(
-                    token=token,
-                    pair_id=pair_id,
-                    role=role,
-                    slot=123,
-                    latent_z=z,
-                    k=k,
-                    codec=codecs[role],
-                    dtype=dtype,
-                    goal=goal,
-                    scan_time_s=12.3,
-                    episode_seed=0,
+                    role=role, slot=123, latent_z=z, dtype=dtype, goal=goal, episode_seed=0
                 )
                 add(f"LSA k={k} {dtype} payload (n_b*k)", role, paper_bits(k, dtype))
                 add(f"LSA k={k} {dtype} UplinkFrame", role, frame_bits(frame))
@@ -178,8 +172,10 @@ def bench_bits(
         "nominal_raw_bits": nominal,
         "encoder_sha256": {r: store.entry(f"encoder_{r}")["sha256"][:16] for r in ROLES},
         "codec_versions": {r: codecs[r].version for r in ROLES},
-        "frame_notes": "UplinkFrame bits = len(SerializeToString()) * 8, channel stamp cleared;"
-        " front frames carry the 3-float goal vector, rear frames none",
+        "frame_notes": "UplinkFrame bits = len(SerializeToString()) * 8 without the channel stamp"
+        " and emulation bookkeeping; the session is bound per stream (metadata); front frames"
+        " carry the 3-float goal vector, rear frames none",
+        **frame_overheads(settings.sim.max_slots, {r: codecs[r].version for r in ROLES}),
         "zstd_levels": list(ZSTD_LEVELS),
         "draco": {"quantization_bits": list(DRACO_QBITS), "compression_level": DRACO_LEVEL},
         "rows": table,
@@ -202,3 +198,56 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             f"{r['ratio_vs_nominal_20k']:.5f} | {note} |"
         )
     return "\n".join(lines)
+
+
+def frame_overheads(max_slots: int, codec_versions: dict[str, str]) -> dict[str, Any]:
+    """Non-payload bytes per frame, worst case over ``REPORT_K`` x float32/float16 and slots
+    0..max_slots-1, for the frame as sent and for a per-frame-session layout (module doc)."""
+    from ugvedge.frames import frame_bits_for_k
+    from ugvedge.payload import BITS_PER_VALUE
+
+    slots = (0, max_slots - 1)
+    out: dict[str, Any] = {}
+    for role in ROLES:
+        lean = legacy = 0
+        for k in REPORT_K:
+            for dtype, bits in BITS_PER_VALUE.items():
+                payload = k * bits // 8
+                for slot in slots:
+                    lean = max(lean, frame_bits_for_k(role, k, dtype, slot) // 8 - payload)
+                    legacy = max(
+                        legacy,
+                        per_frame_session_bytes(role, k, payload, slot, codec_versions[role])
+                        - payload,
+                    )
+        out[f"overhead_bytes_{role}"] = lean
+        out[f"per_frame_session_overhead_bytes_{role}"] = legacy
+    out["overhead_slots"] = list(slots)
+    return out
+
+
+def _varint_len(n: int) -> int:
+    length = 1
+    while n >= 0x80:
+        n >>= 7
+        length += 1
+    return length
+
+
+def _field(payload_len: int) -> int:
+    """Bytes of a length-delimited field with a one-byte tag."""
+    return 1 + _varint_len(payload_len) + payload_len
+
+
+def per_frame_session_bytes(
+    role: str, k: int, payload: int, slot: int, codec_version: str, pair_id: str = "pair-0000"
+) -> int:
+    """Serialized bytes of a frame that repeats the session in every frame: token (32 chars),
+    pair id, role enum, slot, k, payload, dtype enum, codec id ("lsa") and version, the goal as
+    a message of three floats (front), and a double scan time."""
+    size = _field(32) + _field(len(pair_id)) + 2  # token, pair id, role
+    size += (1 + _varint_len(slot) if slot else 0) + 1 + _varint_len(k)
+    size += _field(payload) + 2 + _field(3) + _field(len(codec_version))  # dtype, codec
+    if role == "front":
+        size += _field(3 * 5)  # GoalVector: three float fields, tag + 4 bytes each
+    return size + 9  # scan_time_s: tag + fixed64

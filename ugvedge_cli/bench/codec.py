@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import secrets
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -116,33 +115,12 @@ def bench_codec(
     x = corpus[int(rng.integers(len(corpus)))].copy()
     z = codec.encode(x, k)
     payload = pack_payload(z, s.codec.dtype)
-    token = secrets.token_urlsafe(24)
     goal = (7.5, 0.3, -0.2)
     frame = build_uplink_frame(
-        token=token,
-        pair_id="pair-0000",
-        role="front",
-        slot=123,
-        latent_z=z,
-        k=k,
-        codec=codec,
-        dtype=s.codec.dtype,
-        goal=goal,
-        scan_time_s=12.3,
-        episode_seed=0,
+        role="front", slot=123, latent_z=z, dtype=s.codec.dtype, goal=goal, episode_seed=0
     )
     rear = build_uplink_frame(
-        token=token,
-        pair_id="pair-0000",
-        role="rear",
-        slot=123,
-        latent_z=z,
-        k=k,
-        codec=codec,
-        dtype=s.codec.dtype,
-        goal=None,
-        scan_time_s=12.3,
-        episode_seed=0,
+        role="rear", slot=123, latent_z=z, dtype=s.codec.dtype, goal=None, episode_seed=0
     )
     timings = {
         "encode": _percentiles_us(lambda: codec.encode(x, k), iters),
@@ -154,7 +132,8 @@ def bench_codec(
             lambda: codec.decode(unpack_payload(payload, k, s.codec.dtype), k), iters
         ),
         "decode_frame": _percentiles_us(
-            lambda: decode_frame_latent(frame, codec, s.codec.k_min, s.codec.k_max), iters
+            lambda: decode_frame_latent(frame, codec, s.codec.dtype, s.codec.k_min, s.codec.k_max),
+            iters,
         ),
         "frame_bits": _percentiles_us(lambda: frame_bits(frame), iters),
     }

@@ -28,7 +28,7 @@ import typer
 from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec
 from ugvedge.config import ROLES, Settings
-from ugvedge.frames import build_uplink_frame
+from ugvedge.frames import StreamBinding, build_uplink_frame
 from ugvedge.v1 import edge_pb2
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
@@ -57,7 +57,6 @@ def _plan(
     for p in range(pairs):
         pair_id = f"bench-{p:04d}"
         ch = ShannonChannel(episode_channel(s.channel, 0), pair_id)  # the proxy's, seed 0
-        token = secrets.token_urlsafe(24)
         for role in ROLES:
             seen: dict[float, int] = defaultdict(int)
             frames = []
@@ -67,16 +66,11 @@ def _plan(
                 seen[g] += 1
                 frames.append(
                     build_uplink_frame(
-                        token=token,
-                        pair_id=pair_id,
                         role=role,
                         slot=slot,
                         latent_z=rng.normal(size=k).astype(np.float32),
-                        k=k,
-                        codec=codec,
                         dtype=s.codec.dtype,
                         goal=(8.0, 0.3, -0.1) if role == "front" else None,
-                        scan_time_s=slot * s.sim.slot_s,
                         episode_seed=0,  # no episode: the proxy's channel for layout seed 0
                     )
                 )
@@ -84,7 +78,9 @@ def _plan(
     return plan
 
 
-async def _run(s: Settings, plan: dict[tuple[str, str], list[Any]]) -> dict[str, Any]:
+async def _run(
+    s: Settings, plan: dict[tuple[str, str], list[Any]], codec: LsaCodec
+) -> dict[str, Any]:
     import grpc
 
     from ugvedge.v1 import edge_pb2_grpc
@@ -108,20 +104,28 @@ async def _run(s: Settings, plan: dict[tuple[str, str], list[Any]]) -> dict[str,
     channel = grpc.aio.insecure_channel(f"127.0.0.1:{proxy.port}")
     stub = edge_pb2_grpc.EdgeOffloadStub(channel)
 
-    async def stream(frames: list[Any]) -> None:
-        call = stub.Control()
+    async def stream(pair_id: str, role: str, frames: list[Any]) -> None:
+        binding = StreamBinding(
+            token=secrets.token_urlsafe(24),
+            pair_id=pair_id,
+            role=role,
+            codec_id=codec.codec_id,
+            codec_version=codec.version,
+            dtype=s.codec.dtype,
+        )
+        call = stub.Control(metadata=binding.metadata())
         for f in frames:
-            sent[(f.pair_id, int(f.role), int(f.slot))] = now()
+            sent[(pair_id, role, int(f.slot))] = now()
             await call.write(f)
             down = await call.read()
             if down is grpc.aio.EOF or down.slot != f.slot:
-                raise RuntimeError(f"stream {f.pair_id}: expected downlink {f.slot}, got {down}")
+                raise RuntimeError(f"stream {pair_id}: expected downlink {f.slot}, got {down}")
         await call.done_writing()
         await call.code()
 
     t0, cpu0 = now(), time.process_time()
     try:
-        await asyncio.gather(*(stream(frames) for frames in plan.values()))
+        await asyncio.gather(*(stream(p, r, frames) for (p, r), frames in plan.items()))
     finally:
         wall, cpu = now() - t0, time.process_time() - cpu0
         order_waits = proxy.metrics.value("ugvedge_proxy_order_waits_total")
@@ -179,7 +183,7 @@ def bench_proxy(
     codec = LsaCodec.fit(np.random.default_rng(0).random((512, s.codec.latent_dim), np.float32))
     plan = _plan(s, pairs, slots, ks, codec)
     try:
-        raw = asyncio.run(_run(s, plan))
+        raw = asyncio.run(_run(s, plan, codec))
     except (OSError, RuntimeError) as exc:
         fail(f"proxy benchmark failed: {exc}")
     result = _summarize(s, raw, pairs, ks)
@@ -192,16 +196,14 @@ def bench_proxy(
 
 
 def _summarize(s: Settings, raw: dict[str, Any], pairs: int, ks: list[int]) -> dict[str, Any]:
-    from ugvedge.frames import role_to_proto
-
     by_key = {}
     for r in raw["records"]:
         a = r.admission
-        by_key[(a.pair_id, role_to_proto(a.role), a.slot)] = r
+        by_key[(a.pair_id, a.role, a.slot)] = r
     t_up, upstream_err, own_err, client_err, gains, kk = [], [], [], [], [], []
     for rec in raw["received"]:
         f = rec.frame
-        key = (f.pair_id, int(f.role), int(f.slot))
+        key = (rec.pair_id, rec.role, int(f.slot))
         r = by_key[key]
         tu = r.admission.t_up_s
         t_up.append(tu)

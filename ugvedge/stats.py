@@ -1,0 +1,115 @@
+"""The project's statistics, in one place: binomial intervals and paired tests.
+
+Everything that reports a success rate or compares two strategies calls these, so an interval or
+a p value means the same thing in the eval JSON, the edge's stats API and the frontier.
+
+- ``wilson_interval``: Wilson score interval of a binomial proportion. Chosen over the normal
+  approximation because it stays inside [0, 1] and is sound for small episode counts and success
+  rates near 1, which is where this project's strategies sit.
+- ``mcnemar_exact_p``: exact McNemar test for paired binary outcomes (success of two strategies
+  on the same seeds). Only the discordant seeds carry information; under H0 each discordant seed
+  is a fair coin, so the exact two-sided binomial test on them is used (no chi-square
+  approximation, which is poor for the handful of discordant seeds a 100-episode run gives).
+- ``paired_bootstrap_p`` / ``bootstrap_mean_ci``: for per-episode continuous figures (the mean
+  per-slot r3), whose distribution is skewed by failed episodes, so no normality is assumed.
+
+Core module: numpy and the standard library only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+_BOOT_CHUNK_VALUES = 4_000_000  # resampled values held in memory at once
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of ``successes`` out of ``n`` (95% with the default z).
+
+    (0, 1) when n == 0: no episodes say nothing about the rate."""
+    if n <= 0:
+        return (0.0, 1.0)
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in 0..n={n}, got {successes}")
+    phat = successes / n
+    denom = 1.0 + z * z / n
+    centre = (phat + z * z / (2 * n)) / denom
+    half = z * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mcnemar_exact_p(b: int, c: int) -> float:
+    """Two-sided exact McNemar p value on the discordant pairs ``b`` and ``c``.
+
+    b = seeds where only the first strategy succeeded, c = where only the second did.
+    p = min(1, 2 P(X <= min(b, c))), X ~ Bin(b + c, 1/2); 1.0 when b + c = 0 (no discordant
+    seed: no evidence either way). The binomial sum is exact integer arithmetic, divided once."""
+    if b < 0 or c < 0:
+        raise ValueError(f"discordant counts must be >= 0, got b={b}, c={c}")
+    n = int(b) + int(c)
+    if n == 0:
+        return 1.0
+    k = min(int(b), int(c))
+    tail = sum(math.comb(n, i) for i in range(k + 1))
+    return min(1.0, 2 * tail / 2**n)
+
+
+def _bootstrap_means(values: np.ndarray, n_boot: int, seed: int) -> np.ndarray:
+    """``n_boot`` means of resamples (with replacement) of ``values``, reproducible by seed."""
+    n = values.shape[0]
+    rng = np.random.default_rng(seed)
+    rows = max(1, _BOOT_CHUNK_VALUES // n)
+    out = np.empty(n_boot, dtype=np.float64)
+    for start in range(0, n_boot, rows):
+        m = min(rows, n_boot - start)
+        out[start : start + m] = values[rng.integers(0, n, size=(m, n))].mean(axis=1)
+    return out
+
+
+def _as_sample(values: Sequence[float] | np.ndarray, n_boot: int) -> np.ndarray:
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    if a.size == 0:
+        raise ValueError("need at least one value")
+    if not np.isfinite(a).all():
+        raise ValueError("values must be finite")
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    return a
+
+
+def paired_bootstrap_p(
+    diffs: Sequence[float] | np.ndarray, n_boot: int = 10_000, seed: int = 0
+) -> float:
+    """Two-sided bootstrap p value for H0: mean(diffs) = 0, diffs = per-seed paired differences.
+
+    The differences are centred (so the resampling distribution obeys H0), resampled ``n_boot``
+    times, and p = (1 + #{|bootstrap mean| >= |observed mean|}) / (1 + n_boot): the +1
+    correction counts the observed sample as one of the resamples, so p is never 0."""
+    d = _as_sample(diffs, n_boot)
+    observed = float(d.mean())
+    boot = _bootstrap_means(d - observed, n_boot, seed)
+    # a resample mean equal to |observed| in exact arithmetic may land a rounding error below it
+    tol = 1e-12 * max(1.0, float(np.abs(d).max()))
+    hits = int(np.count_nonzero(np.abs(boot) >= abs(observed) - tol))
+    return (hits + 1) / (n_boot + 1)
+
+
+def bootstrap_mean_ci(
+    values: Sequence[float] | np.ndarray,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of mean(values) at ``level`` (one value: (v, v))."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    a = _as_sample(values, n_boot)
+    if a.size == 1:
+        return (float(a[0]), float(a[0]))
+    boot = _bootstrap_means(a, n_boot, seed)
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(boot, [alpha, 1.0 - alpha])
+    return (float(lo), float(hi))
