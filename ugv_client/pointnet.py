@@ -4,10 +4,13 @@ Stage 1 of the two-stage compression (DESIGN.md section 5, paper eqs. feature ex
 static compressor): f_e (set abstraction layers) then f_s (FC head) -> x in [0, 1]^128.
 One instance per UGV role (the paper's theta_e1 / theta_e2).
 
-Speed notes (one core, ~4k voxelized points): the FPS loop is vectorized over the batch and
-writes every centre's squared distances to all points into a (S, N) matrix as it goes, so the
-ball query needs no second distance computation (and no ``|a|^2 - 2ab + |b|^2`` cancellation);
-the ball query turns ``dist <= r^2`` into "first ``nsample`` in index order" with one
+Speed notes (one core, ~4k voxelized points): FPS writes every centre's squared distances to
+all points into a (S, N) matrix as it goes, so the ball query needs no second distance
+computation (and no ``|a|^2 - 2ab + |b|^2`` cancellation). Both run as compiled kernels
+(``ugv_client.sampling_kernels``, numba) on float32 CPU tensors, bit-identical to the PyTorch
+loops kept here (``fps_torch``, ``ball_query_torch``: other dtypes, and the reference the tests
+hold the kernels to): the PyTorch FPS loop is vectorized over the batch but dispatch-bound, the
+PyTorch ball query turns ``dist <= r^2`` into "first ``nsample`` in index order" with one
 ``nonzero`` instead of a sort or top-k; the first layer of each MLP is split into a part on the
 grouped relative coordinates and a part on the input features, the latter applied to the N
 input points *before* gathering (the same linear map, on far fewer rows).
@@ -26,12 +29,16 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
+from ugv_client import sampling_kernels
 from ugvedge.config import EncoderSettings
 
 _INF = float("inf")
+# The compiled FPS / ball-query kernels (False: the PyTorch loops everywhere, for comparison).
+KERNELS_ENABLED = True
 
 
 # ----------------------------------------------------------------------------- primitives
@@ -45,7 +52,37 @@ def farthest_point_sample(
     start: torch.Tensor | None = None,
     return_distances: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Iterative farthest point sampling, batched.
+    """Iterative farthest point sampling, batched (see ``fps_torch`` for the contract): the
+    compiled kernel for float32 CPU input, else the PyTorch loop. Indices and distances carry
+    no gradient (they are geometry, not learned)."""
+    if xyz.dim() != 3 or xyz.shape[-1] != 3:
+        raise ValueError(f"xyz must be (B, N, 3), got {tuple(xyz.shape)}")
+    b, n, _ = xyz.shape
+    if n == 0 or npoint < 1:
+        raise ValueError(f"need N >= 1 points and npoint >= 1, got N={n}, npoint={npoint}")
+    if not _use_kernels(xyz):
+        return fps_torch(xyz, npoint, valid=valid, start=start, return_distances=return_distances)
+    x = xyz.detach().contiguous().numpy()
+    v = np.ones((b, n), dtype=np.bool_) if valid is None else valid.contiguous().numpy()
+    st = np.zeros(b, np.int64) if start is None else start.to(torch.long).reshape(b).numpy()
+    dist = np.empty((b, npoint, n) if return_distances else (0, 0, 0), dtype=np.float32)
+    idx = sampling_kernels.fps_kernel(x, v, np.ascontiguousarray(st), int(npoint), dist)
+    return torch.from_numpy(idx), (torch.from_numpy(dist) if return_distances else None)
+
+
+def _use_kernels(t: torch.Tensor) -> bool:
+    return KERNELS_ENABLED and t.dtype == torch.float32 and t.device.type == "cpu"
+
+
+def fps_torch(
+    xyz: torch.Tensor,
+    npoint: int,
+    *,
+    valid: torch.Tensor | None = None,
+    start: torch.Tensor | None = None,
+    return_distances: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Iterative farthest point sampling, batched, in PyTorch.
 
     xyz (B, N, 3); valid (B, N) bool (False = padding, never picked while a valid point is left
     unpicked); start (B,) long, index of the first pick (default 0). Returns indices (B, npoint)
@@ -91,6 +128,17 @@ def pairwise_sq_dist(centres: torch.Tensor, points: torch.Tensor) -> torch.Tenso
 
 
 def ball_query(dist2: torch.Tensor, radius: float, nsample: int) -> torch.Tensor:
+    """PointNet++ ball query (see ``ball_query_torch`` for the contract): the compiled kernel
+    for float32 CPU input, else the PyTorch version."""
+    if not _use_kernels(dist2) or dist2.dim() != 3:
+        return ball_query_torch(dist2, radius, nsample)
+    d = dist2.detach().contiguous().numpy()
+    return torch.from_numpy(
+        sampling_kernels.ball_query_kernel(d, float(radius * radius), int(nsample))
+    )
+
+
+def ball_query_torch(dist2: torch.Tensor, radius: float, nsample: int) -> torch.Tensor:
     """PointNet++ ball query on precomputed squared distances (B, S, N) -> (B, S, nsample).
 
     For every centre: the first ``nsample`` point indices, in index order, with

@@ -175,8 +175,10 @@ class ChannelSettings(BaseModel):
         7.6,
         gt=0,
         description="rayleigh mode: d_ref, where the path-loss part is 0 dB. Calibrated so that "
-        "the median gain over the floor UGVs drive on is ~0 dB, the middle of levels_db: "
-        "`ugvedge channel calibrate` (docs/CHANNEL.md) gives the numbers",
+        "the median gain over the floor UGVs drive on is ~0 dB, the middle of levels_db: over "
+        "the routes of 1000 layouts (58,306 points) the median-0 d_ref is 7.63 m, and at 7.6 m "
+        "the gain's p5/p50/p95 are -17.0/-0.05/19.5 dB, 99% inside [-30, 30] dB. Reproduce: "
+        "`ugvedge channel calibrate` (docs/CHANNEL.md)",
     )
     shadowing_sigma_db: float = Field(
         6.0,

@@ -220,6 +220,68 @@ def test_back_to_back_episodes_distributed_equal_in_process(
     assert per_episode[0] != per_episode[1]
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_distributed_run_equals_in_process_pair_under_20pct_uplink_loss(
+    tmp_path: Path, stand_in_models: Path, dist
+):
+    """20% uplink loss: the proxy drops frames, and the edge (PairCoordinator) and the
+    in-process pair fill them in by the same rules (ugvedge.slot_rules). Same seeds -> same
+    outcomes and slot counts; the same frames dropped; every frame's bits (so its k), g and
+    T_up; every command the world receives, when it takes effect and the slot it answers; the
+    stale commands the world discarded. A slot with one frame dropped is answered at the edge's
+    slot deadline (the dropped role's command at the present frame's T_up); a slot with both
+    dropped is never answered, and both UGVs fail safe (zero velocity at once, k kept) in
+    exactly those slots. The drl strategy: k varies, every episode starts at its initial k."""
+    # the edge's slot deadline answers a half slot; each UGV's downlink deadline (longer) ends a
+    # slot nobody answers; both far beyond any hold here, so timing never decides the outcome
+    s = dist.stack_settings(
+        tmp_path, stand_in_models, channel={"loss_prob": 0.2, "seed": LOSS_CHANNEL_SEED},
+        service={"ugv_downlink_deadline_s": 4.0}, edge={"slot_deadline_s": 1.5,
+                                                        "default_strategy": "drl"},
+    )  # fmt: skip
+    seeds = [SEED + i for i in range(LOSS_EPISODES)]
+    clients, rec, admitted = asyncio.run(_run_distributed(dist, s, SEED, episodes=LOSS_EPISODES))
+    local = _run_in_process(dist, s, seeds)
+
+    results = clients.front.stats.episode_results
+    assert [r["seed"] for r in results] == seeds
+    for r, st in zip(results, local.stats, strict=True):
+        assert (r["outcome"], r["reason"], r["slots"]) == (
+            "success" if st.success else "failure",
+            st.reason,
+            st.slots,
+        )
+    # the same frames, the same channel, the same drops
+    dist_channel = {(a.episode_seed, a.slot, a.role): (a.bits, a.gain_db, a.t_up_s)
+                    for a in admitted}  # fmt: skip
+    assert len(dist_channel) == len(admitted) == 2 * sum(st.slots for st in local.stats)
+    assert dist_channel.keys() == local.channel.keys()
+    for key, (bits, g, t_up) in local.channel.items():
+        got = dist_channel[key]
+        assert got[:2] == (bits, g), key
+        assert got[2] == pytest.approx(t_up, rel=1e-12), key
+    dist_dropped = {(a.episode_seed, a.slot, a.role): a.drop is not None for a in admitted}
+    assert dist_dropped == local.dropped
+    per_slot: dict[tuple[int, int], int] = {}
+    for (seed, slot, _role), dropped in local.dropped.items():
+        per_slot[(seed, slot)] = per_slot.get((seed, slot), 0) + dropped
+    one = sorted(k for k, n in per_slot.items() if n == 1)
+    both = sorted(k for k, n in per_slot.items() if n == 2)
+    assert one and both, (one, both)  # both paths of the rules are exercised
+    # fail-safe exactly where no frame reached the edge (world episode i = seeds[i - 1])
+    for c in (clients.front, clients.rear):
+        assert sorted((seeds[ep - 1], slot) for ep, slot in c.stats.failsafe_slots) == both
+    n = LOSS_EPISODES
+    _assert_same_commands([c for c in rec.commands if 1 <= c[0] <= n], local.cmds)
+    _assert_same_apply_times([a for a in rec.apply_times if 1 <= a[0] <= n], local.applies)
+    assert rec.episode_stale()[:n] == [st.stale_commands for st in local.stats]
+    print(
+        f"loss 20%: {len(admitted)} frames, one dropped in slots {one}, both in {both}; "
+        f"distributed == in-process over {n} episodes"
+    )
+
+
 def _globals(s) -> list[str]:
     """`--set` options giving a child process this test stack's settings."""
     sv = s.service

@@ -20,8 +20,10 @@ from ugv_client.pointnet import (
     PointNetEncoder,
     SALayerConfig,
     ball_query,
+    ball_query_torch,
     farthest_point_sample,
     fold_batchnorm,
+    fps_torch,
     pad_clouds,
     pairwise_sq_dist,
 )
@@ -105,6 +107,41 @@ def test_ball_query_ignores_masked_points() -> None:
     d2 = pairwise_sq_dist(pts[:, :1], pts)
     d2[..., 1] = float("inf")  # as SetAbstraction masks padding
     assert ball_query(d2, 0.5, 4).tolist() == [[[0, 2, 0, 0]]]
+
+
+def test_compiled_kernels_equal_the_torch_loops_bit_for_bit() -> None:
+    """The numba FPS and ball query give exactly the PyTorch loops' picks, distances and balls
+    (same float32 operations in the same order), with padding, starts and ties."""
+    rng = np.random.default_rng(7)
+    clouds = [torch.from_numpy(rng.normal(size=(m, 3)).astype(np.float32) * 4) for m in (900, 57)]
+    clouds.append(torch.from_numpy(np.round(rng.normal(size=(300, 3)), 1).astype(np.float32)))
+    xyz, valid = pad_clouds(clouds)  # rounded cloud: many equal distances (ties)
+    starts = torch.tensor([5, 0, 299])
+    for npoint in (1, 64, 400):
+        got_i, got_d = farthest_point_sample(
+            xyz, npoint, valid=valid, start=starts, return_distances=True
+        )
+        ref_i, ref_d = fps_torch(xyz, npoint, valid=valid, start=starts, return_distances=True)
+        assert torch.equal(got_i, ref_i)
+        assert got_d is not None and ref_d is not None
+        assert torch.equal(got_d, ref_d)
+        d2 = ref_d.masked_fill(~valid.unsqueeze(1), float("inf"))
+        for radius, k in ((0.3, 8), (1.0, 32), (50.0, 16)):
+            assert torch.equal(ball_query(d2, radius, k), ball_query_torch(d2, radius, k))
+    far = torch.full((1, 2, 5), float("inf"))  # no point in any ball: nearest (first) fallback
+    far[0, 1, 3] = 9.0
+    assert torch.equal(ball_query(far, 0.5, 3), ball_query_torch(far, 0.5, 3))
+
+
+def test_encoder_outputs_do_not_depend_on_the_kernels(
+    scans: list[np.ndarray], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import ugv_client.pointnet as pn
+
+    enc = OnboardEncoder.untrained(Settings(), "front")
+    fast = enc.encode_batch(scans)
+    monkeypatch.setattr(pn, "KERNELS_ENABLED", False)
+    assert np.array_equal(enc.encode_batch(scans), fast)
 
 
 # ----------------------------------------------------------------------------- preprocessing
