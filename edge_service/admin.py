@@ -4,6 +4,12 @@ It reads the same in-memory state as the gRPC side (no locks needed: one loop) a
 store (flushed first, queried in a worker thread). Routes: /healthz, /v1/stats, /v1/pairs,
 /v1/pairs/{id}, /v1/episodes, PUT /v1/pairs/{id}/strategy (bearer token), /v1/latency (the
 edge-internal slot latency the load benchmark reads), /metrics (Prometheus). OpenAPI at /docs.
+
+The OpenAPI schema is the contract: every status a route answers is listed with its body model
+(422 always in FastAPI's validation-error shape, other errors as ``ErrorBody``), and every
+parameter is constrained there exactly as the server checks it, so a client generated from the
+schema (or schemathesis, tests/edge_service/test_admin_contract.py) never sends a request the
+schema allows and the server refuses.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, Response
 from fastapi.encoders import jsonable_encoder
@@ -22,8 +28,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, create_model
 
+from edge_service.fleet import FleetPairs
 from edge_service.service import EdgeService
 from edge_service.sessions import PAIR_ID_RE
 from edge_service.store import episode_dict
@@ -35,9 +42,16 @@ log = logging.getLogger(__name__)
 # module level: the route annotations are strings (postponed), FastAPI resolves them here
 _bearer = HTTPBearer(auto_error=False)
 PairId = Annotated[str, Path(pattern=PAIR_ID_RE.pattern, description="pair id")]
+STRATEGY_MAX_LEN = 32
 
 
 # -- response models ---------------------------------------------------------------------------
+class ErrorBody(BaseModel):
+    """Every error other than a 422: what went wrong, for a person to read."""
+
+    detail: str
+
+
 class Health(BaseModel):
     status: Literal["ok", "draining"]
     version: str
@@ -141,9 +155,10 @@ class EpisodeList(BaseModel):
 
 
 class StrategyIn(BaseModel):
-    strategy: str = Field(
-        min_length=1, max_length=32, description="drl, fixed:K, random[:SEED], greedy[:DB], full"
-    )
+    """The body of ``PUT /v1/pairs/{id}/strategy``; each app narrows ``strategy`` to its own k
+    range with ``strategy_body`` (the pattern depends on settings.codec.k_min/k_max)."""
+
+    strategy: str = Field(min_length=1, max_length=STRATEGY_MAX_LEN)
 
 
 class Latency(BaseModel):
@@ -157,19 +172,89 @@ class Latency(BaseModel):
     max_s: float | None
 
 
-def _parse_since(since: str | None) -> float | None:
-    if since is None:
-        return None
-    try:
-        return float(since)
-    except ValueError:
-        pass
-    try:
-        return datetime.fromisoformat(since).timestamp()
-    except ValueError:
-        raise HTTPException(
-            422, f"since must be unix seconds or an ISO 8601 time, got {since!r}"
-        ) from None
+# -- request parameters ------------------------------------------------------------------------
+def int_range_pattern(lo: int, hi: int) -> str:
+    """A regex alternation matching exactly the decimal integers lo..hi (0 <= lo <= hi), written
+    without sign or leading zeros: the ``K`` of ``fixed:K`` in the schema."""
+    if not 0 <= lo <= hi:
+        raise ValueError(f"need 0 <= lo <= hi, got {lo}..{hi}")
+    parts: list[str] = []
+    for width in range(len(str(lo)), len(str(hi)) + 1):
+        a = max(lo, 10 ** (width - 1) if width > 1 else 0)
+        b = min(hi, 10**width - 1)
+        parts += _same_width(str(a), str(b))
+    return "|".join(parts)
+
+
+def _same_width(a: str, b: str) -> list[str]:
+    """Alternatives matching every digit string from ``a`` to ``b`` (same width, a <= b)."""
+    if a == b:
+        return [a]
+    if len(a) == 1:
+        return [f"[{a}-{b}]"]
+    if a[0] == b[0]:
+        return [a[0] + p for p in _same_width(a[1:], b[1:])]
+    rest = len(a) - 1
+    low_full, high_full = a[1:] == "0" * rest, b[1:] == "9" * rest
+    out: list[str] = []
+    if not low_full:  # a[0] followed by a[1:]..99..9
+        out += [a[0] + p for p in _same_width(a[1:], "9" * rest)]
+    first = int(a[0]) + (0 if low_full else 1)
+    last = int(b[0]) - (0 if high_full else 1)
+    if first <= last:  # whole blocks: any digits after the first
+        lead = str(first) if first == last else f"[{first}-{last}]"
+        out.append(lead + "[0-9]" * rest)
+    if not high_full:  # b[0] followed by 00..0..b[1:]
+        out += [b[0] + p for p in _same_width("0" * rest, b[1:])]
+    return out
+
+
+def strategy_pattern(k_min: int, k_max: int) -> str:
+    """The regex of the k strategy specs the admin API takes: the canonical spelling (lower
+    case, no spaces, plain decimals) of what ``edge_service.strategies.parse_strategy`` accepts
+    with this k range. ``fixed:K`` is limited to k_min..k_max and ``budget:MS`` to MS > 0 here,
+    as the parser limits them, so every string the schema allows is a strategy the edge takes
+    (tests/edge_service/test_admin_contract.py checks this against the parser)."""
+    number = r"-?[0-9]+(\.[0-9]+)?"
+    positive = r"[0-9]*[1-9][0-9]*(\.[0-9]+)?|[0-9]+\.[0-9]*[1-9][0-9]*"  # a nonzero digit
+    return (
+        rf"^(drl|full|fixed:({int_range_pattern(k_min, k_max)})|random(:-?[0-9]+)?"
+        rf"|greedy(:{number})?|budget:({positive}))$"
+    )
+
+
+def strategy_body(k_min: int, k_max: int) -> type[StrategyIn]:
+    """``StrategyIn`` with ``strategy`` constrained to ``strategy_pattern(k_min, k_max)``."""
+    return create_model(
+        "StrategyIn",
+        __base__=StrategyIn,
+        strategy=(
+            str,
+            Field(
+                min_length=1,
+                max_length=STRATEGY_MAX_LEN,
+                pattern=strategy_pattern(k_min, k_max),
+                description=f"drl, full, fixed:K ({k_min} <= K <= {k_max}), random[:SEED], "
+                "greedy[:DB], budget:MS (MS > 0)",
+            ),
+        ),
+    )
+
+
+def _without_null(schema: dict[str, Any]) -> None:
+    """Drop ``null`` from an optional query parameter's schema: a query string cannot carry a
+    null (absent is how a client says "no filter"), so the schema must not offer one."""
+    schema["anyOf"] = [s for s in schema.get("anyOf", []) if s.get("type") != "null"]
+
+
+# unix seconds (finite) or an RFC 3339 date-time (a naive one is read as local time)
+SinceValue = Annotated[float, Field(allow_inf_nan=False)] | datetime
+
+
+def _since_seconds(since: float | datetime | None) -> float | None:
+    if isinstance(since, datetime):
+        return since.timestamp()
+    return since
 
 
 def _printable(value: object) -> object:
@@ -183,8 +268,11 @@ def _printable(value: object) -> object:
     return value
 
 
-def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
-    """The admin app bound to one running ``EdgeService``."""
+def create_admin_app(
+    service: EdgeService, admin_token: str, fleet: FleetPairs | None = None
+) -> FastAPI:
+    """The admin app bound to one running ``EdgeService``; with ``fleet`` (replicas sharing a
+    PostgreSQL store) the pair routes answer for every replica's pairs (edge_service/fleet.py)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -208,6 +296,15 @@ def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
             status_code=422,
             content={"detail": jsonable_encoder(_printable(exc.errors()))},
         )
+
+    codec = service.settings.codec
+    strategy_in = strategy_body(codec.k_min, codec.k_max)
+    error = {"model": ErrorBody}
+    unauthorized = {
+        **error,
+        "description": "missing or wrong bearer token",
+        "headers": {"WWW-Authenticate": {"schema": {"type": "string", "const": "Bearer"}}},
+    }
 
     def require_token(
         cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
@@ -238,9 +335,16 @@ def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
     async def stats(
         pair: Annotated[str | None, Query(max_length=64)] = None,
         strategy: Annotated[str | None, Query(max_length=32)] = None,
-        since: Annotated[str | None, Query(description="unix seconds or ISO 8601")] = None,
+        since: Annotated[
+            SinceValue | None,
+            Query(
+                description="only episodes ended at or after this time: unix seconds or an "
+                "RFC 3339 date-time (without an offset: local time)",
+                json_schema_extra=_without_null,
+            ),
+        ] = None,
     ) -> Stats:
-        t = _parse_since(since)
+        t = _since_seconds(since)
         await service.store.flush()
         data = await asyncio.to_thread(service.store.stats, pair, strategy, t)
         data["filters"] = {"pair": pair, "strategy": strategy, "since": t}
@@ -248,31 +352,47 @@ def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
 
     @app.get("/v1/pairs", response_model=PairList)
     async def pairs() -> PairList:
-        views = [service.pair_view(p) for _, p in sorted(service.pairs.pairs.items())]
+        if fleet is not None:
+            views = fleet.views()
+        else:
+            views = [service.pair_view(p) for _, p in sorted(service.pairs.pairs.items())]
         return PairList.model_validate({"pairs": views})
 
-    @app.get("/v1/pairs/{pair_id}", response_model=PairView)
+    @app.get(
+        "/v1/pairs/{pair_id}",
+        response_model=PairView,
+        responses={404: {**error, "description": "no edge sharing this store knows the pair"}},
+    )
     async def pair(pair_id: PairId) -> PairView:
         p = service.pairs.pairs.get(pair_id)
-        if p is None:
+        view = fleet.view(pair_id) if fleet is not None else p and service.pair_view(p)
+        if view is None:
             raise HTTPException(404, f"unknown pair {pair_id!r}")
-        return PairView.model_validate(service.pair_view(p))
+        return PairView.model_validate(view)
 
-    @app.put(
+    async def set_strategy(pair_id: PairId, body: StrategyIn) -> PairView:
+        """Switch the pair's k strategy from its next processed slot (an unknown pair is
+        created with it, so a strategy can be set before the UGVs join)."""
+        try:
+            await service.set_strategy(pair_id, body.strategy)
+        except StrategyError as exc:  # the parser's own check, behind the schema's pattern
+            problem = {"type": "value_error", "loc": ("body", "strategy"), "msg": str(exc)}
+            raise RequestValidationError([{**problem, "input": body.strategy}]) from None
+        return PairView.model_validate(service.pair_view(service.pairs.pair(pair_id)))
+
+    # the body model is this app's own (its pattern carries the k range); the annotations are
+    # strings FastAPI resolves in this module's globals, so the class is set before registering
+    set_strategy.__annotations__["body"] = strategy_in
+    app.put(
         "/v1/pairs/{pair_id}/strategy",
         response_model=PairView,
         dependencies=[Depends(require_token)],
         responses={
-            401: {"description": "missing or wrong bearer token"},
-            422: {"description": "invalid strategy"},
-        },
-    )
-    async def set_strategy(pair_id: PairId, body: StrategyIn) -> PairView:
-        try:
-            await service.set_strategy(pair_id, body.strategy)
-        except StrategyError as exc:
-            raise HTTPException(422, str(exc)) from None
-        return PairView.model_validate(service.pair_view(service.pairs.pair(pair_id)))
+            400: {**error, "description": "the body is not JSON text (e.g. not UTF-8)"},
+            401: unauthorized,
+            404: {**error, "description": "the path names no route (a pair id with a '/')"},
+        },  # 422 (bad pair id, strategy or JSON): FastAPI's validation error, added by FastAPI
+    )(set_strategy)
 
     @app.get("/v1/episodes", response_model=EpisodeList)
     async def episodes(
@@ -287,7 +407,16 @@ def create_admin_app(service: EdgeService, admin_token: str) -> FastAPI:
     async def latency(after_seq: Annotated[int, Query(ge=0)] = 0) -> Latency:
         return Latency.model_validate(service.metrics.latency_ring.summary(after_seq))
 
-    @app.get("/metrics", response_class=Response)
+    @app.get(
+        "/metrics",
+        response_class=Response,
+        responses={
+            200: {
+                "description": "Prometheus text exposition format",
+                "content": {"text/plain": {"schema": {"type": "string"}}},
+            }
+        },
+    )
     async def metrics() -> Response:
         return Response(generate_latest(service.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 

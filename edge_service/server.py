@@ -26,6 +26,7 @@ from grpc_reflection.v1alpha import reflection
 
 from edge_service.admin import create_admin_app
 from edge_service.admin_token import resolve_admin_token
+from edge_service.fleet import FleetPairs
 from edge_service.grpc_api import EdgeOffloadServicer
 from edge_service.metrics import EdgeMetrics
 from edge_service.policies import PolicySet
@@ -92,6 +93,7 @@ class EdgeServer:
         self.codecs = codecs
         self.policies = policies
         self.service: EdgeService | None = None
+        self.fleet: FleetPairs | None = None  # a shared store: /v1/pairs for every replica
         self.grpc_port: int | None = None
         self.admin_port: int | None = None
         self._grpc: grpc.aio.Server | None = None
@@ -121,19 +123,24 @@ class EdgeServer:
         except BaseException:
             sock.close()
             await server.stop(0)
+            if self.fleet is not None:
+                await self.fleet.stop()
             if self.service is not None:
                 await self.service.close()
             raise
 
     async def _start_parts(self, server: grpc.aio.Server, sock: socket.socket) -> None:
         s = self.settings
-        store = EdgeStore(
-            s.paths.db_path, bucket_s=s.edge.stats_bucket_s, flush_s=s.edge.store_flush_s
-        )
+        # this replica's name in the rows it writes: unique per host (a pod's name) and port
+        replica = f"{socket.gethostname()}:{self.grpc_port}"
+        store = EdgeStore.from_settings(s, replica=replica)
         self.service = EdgeService(
             s, codecs=self.codecs, policies=self.policies, store=store, metrics=EdgeMetrics()
         )
         await self.service.start()
+        if store.shared:
+            self.fleet = FleetPairs(self.service, interval_s=s.edge.store_flush_s, replica=replica)
+            await self.fleet.start()
         add_edge_offload(EdgeOffloadServicer(self.service), server)  # lenient deserializers
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
@@ -151,7 +158,7 @@ class EdgeServer:
         token, self.admin_token_created = resolve_admin_token(s.edge.admin_token, s.paths.db_path)
         if self.admin_token_created:
             self.new_admin_token = token  # the CLI prints it once; never logged
-        app = create_admin_app(self.service, token)
+        app = create_admin_app(self.service, token, fleet=self.fleet)
         tls: dict[str, str] = {}
         if s.edge.admin_https:
             if s.service.tls_cert_file is None or s.service.tls_key_file is None:
@@ -212,6 +219,8 @@ class EdgeServer:
                 self._uvicorn.should_exit = True
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(self._uvicorn_task, timeout=grace + 3.0)
+            if self.fleet is not None:
+                await self.fleet.stop()
             if self.service is not None:
                 await self.service.close()
         finally:

@@ -183,6 +183,21 @@ class EdgeService:
         log.info("pair %s: k strategy -> %s", pair_id, strategy.spec)
         return strategy
 
+    def adopt_strategy(self, pair_id: str, spec: str) -> None:
+        """A strategy stored for ``pair_id`` by another replica sharing the store (the fleet
+        sync, edge_service/fleet.py): the pair uses it from its next processed slot, and a pair
+        that moves here starts with it. A spec this edge cannot parse is logged and ignored."""
+        try:
+            strategy = self.parse_strategy(spec)
+        except ValueError:
+            log.warning("ignoring stored strategy %r of pair %s", spec, pair_id)
+            return
+        self._strategies[pair_id] = strategy.spec
+        p = self.pairs.pairs.get(pair_id)
+        if p is not None and p.strategy.spec != strategy.spec:
+            p.strategy = strategy  # the same spec keeps its instance (and a random one's state)
+            log.info("pair %s: k strategy -> %s (stored by another replica)", pair_id, spec)
+
     # -- Join ----------------------------------------------------------------------------------
     def join(self, request: edge_pb2.JoinRequest) -> JoinResult:
         if self.draining:

@@ -1,12 +1,21 @@
-"""SQLite (WAL) store of episodes, per-slot aggregates and per-pair strategies.
+"""The edge's store of episodes, per-slot aggregates, per-pair strategies and (in a fleet) the
+pairs each replica serves; SQLite (embedded default) or PostgreSQL (shared by replicas).
 
 Writes never block the slot path: the event loop only adds to in-memory accumulators (a dict
 update under an uncontended lock); a background writer thread swaps them out every
 ``flush_s`` and merges them into time buckets of ``bucket_s`` seconds in one transaction.
 Episodes go through the same thread (their id comes back through an asyncio future). Reads open
-their own connection (WAL lets them run beside the writer) and are meant to be called from a
-worker thread (``asyncio.to_thread``). Everything needed by ``/v1/stats`` is in the file, so
-statistics survive a restart.
+their own connection and are meant to be called from a worker thread (``asyncio.to_thread``).
+Everything needed by ``/v1/stats`` is in the database, so statistics survive a restart.
+
+The logic is written once; ``edge_service.store_backends`` says how each database is reached
+and spelled, ``edge_service.store_migrations`` how its schema is versioned. Several writers
+(edge replicas sharing a PostgreSQL database, or processes sharing an SQLite file) neither lose
+nor double-count: a bucket merge reads the row locked for update and writes the sum back, a
+new bucket row is inserted with ``ON CONFLICT DO NOTHING`` and merged if another writer created
+it first, and the retry check of an episode runs in the insert's transaction under a per-pair
+lock. A failed flush (disk full, database down) puts its counts back for the next one, and the
+writer reconnects when its connection is gone.
 """
 
 from __future__ import annotations
@@ -16,10 +25,9 @@ import contextlib
 import json
 import logging
 import queue
-import sqlite3
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,56 +42,42 @@ from edge_service.stats import (
     t_up_percentile,
     wilson_interval,
 )
+from edge_service.store_backends import Backend, backend_for
+from edge_service.store_migrations import migrate
 
 log = logging.getLogger(__name__)
 
 EVENT_KINDS = ("late", "duplicate", "invalid", "out_of_order", "dropped_late")
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS episodes (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    pair_id TEXT NOT NULL,
-    seed INTEGER NOT NULL,
-    strategy TEXT NOT NULL,
-    weights TEXT NOT NULL,
-    policy_versions TEXT NOT NULL,
-    outcome TEXT NOT NULL,
-    reason TEXT NOT NULL,
-    slots INTEGER NOT NULL,
-    edge_slots INTEGER NOT NULL,
-    mean_k_front REAL,
-    mean_k_rear REAL,
-    mean_t_up_s REAL,
-    sim_time_s REAL NOT NULL,
-    started_at REAL NOT NULL,
-    ended_at REAL NOT NULL
-);
-CREATE INDEX IF NOT EXISTS episodes_pair ON episodes (pair_id, id);
-CREATE INDEX IF NOT EXISTS episodes_ended ON episodes (ended_at);
-CREATE TABLE IF NOT EXISTS slot_stats (
-    pair_id TEXT NOT NULL,
-    strategy TEXT NOT NULL,
-    role TEXT NOT NULL,
-    bucket_start REAL NOT NULL,
-    slots INTEGER NOT NULL,
-    k_sum INTEGER NOT NULL,
-    k_hist BLOB NOT NULL,
-    t_up_count INTEGER NOT NULL,
-    t_up_sum REAL NOT NULL,
-    t_up_hist BLOB NOT NULL,
-    late INTEGER NOT NULL,
-    duplicate INTEGER NOT NULL,
-    invalid INTEGER NOT NULL,
-    out_of_order INTEGER NOT NULL,
-    dropped_late INTEGER NOT NULL,
-    PRIMARY KEY (pair_id, strategy, role, bucket_start)
-);
-CREATE TABLE IF NOT EXISTS pair_strategies (
-    pair_id TEXT PRIMARY KEY,
-    strategy TEXT NOT NULL,
-    updated_at REAL NOT NULL
-);
-"""
+_EPISODE_COLUMNS = (
+    "id",
+    "pair_id",
+    "seed",
+    "strategy",
+    "weights",
+    "policy_versions",
+    "outcome",
+    "reason",
+    "slots",
+    "edge_slots",
+    "mean_k_front",
+    "mean_k_rear",
+    "mean_t_up_s",
+    "sim_time_s",
+    "started_at",
+    "ended_at",
+    "replica",
+)
+_SLOT_COLUMNS = (
+    "pair_id, strategy, role, bucket_start, slots, k_sum, k_hist, t_up_count, t_up_sum, "
+    "t_up_hist, late, duplicate, invalid, out_of_order, dropped_late"
+)
+_KEY_WHERE = "pair_id=? AND strategy=? AND role=? AND bucket_start=?"
+
+
+class StoreUnavailable(OSError):
+    """The store's database cannot be opened (a missing PostgreSQL server, an unwritable
+    file): an edge does not start without its store."""
 
 
 @dataclass
@@ -106,6 +100,28 @@ class EpisodeRecord:
     started_at: float
     ended_at: float
     id: int | None = None
+    replica: str | None = None  # the edge replica that stored it (set by the store)
+
+
+@dataclass(frozen=True)
+class PairViewRow:
+    """One pair's /v1/pairs view as the replica that serves it last published it."""
+
+    pair_id: str
+    replica: str
+    last_seen: float | None
+    view: dict[str, Any]
+    updated_at: float
+
+
+@dataclass(frozen=True)
+class FleetSnapshot:
+    """What ``publish_pairs`` read back: every replica's pair views and the stored strategies
+    (pair -> (spec, updated_at))."""
+
+    views: list[PairViewRow]
+    strategies: dict[str, tuple[str, float]]
+    taken_at: float
 
 
 @dataclass
@@ -129,28 +145,57 @@ _Key = tuple[str, str, str, float]
 
 
 class EdgeStore:
-    """The edge's persistent statistics; see the module docstring for the threading model."""
+    """The edge's persistent statistics; see the module docstring for the threading model.
 
-    def __init__(self, db_path: str | Path, *, bucket_s: float = 60.0, flush_s: float = 0.5):
-        self.db_path = Path(db_path)
+    ``location`` is an SQLite file path or a ``Backend`` (``backend_for`` builds one from
+    settings). ``replica`` names this edge in the rows it writes (episodes, pair views)."""
+
+    def __init__(
+        self,
+        location: str | Path | Backend,
+        *,
+        bucket_s: float = 60.0,
+        flush_s: float = 0.5,
+        replica: str = "",
+    ) -> None:
+        self.backend = location if isinstance(location, Backend) else backend_for(location)
         self.bucket_s = float(bucket_s)
         self.flush_s = float(flush_s)
+        self.replica = replica
         self._lock = threading.Lock()
         self._buckets: dict[_Key, _Bucket] = {}
         self._requests: queue.Queue[tuple[Any, ...]] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._closed = False
-        self.db_path.parent.mkdir(parents=True, exist_ok=True)
-        with self._connect() as conn:
-            conn.executescript(_SCHEMA)
+        try:
+            conn = self.backend.connect()
+        except Exception as exc:  # sqlite3 / psycopg errors: one kind for the caller
+            raise StoreUnavailable(
+                f"cannot open the store {self.backend.describe()}: {exc}"
+            ) from exc
+        try:
+            applied = migrate(conn, self.backend)
+        finally:
+            conn.close()
+        if applied:
+            log.info("store %s: schema migrations %s applied", self.backend.describe(), applied)
+
+    @classmethod
+    def from_settings(cls, settings: Any, *, replica: str = "") -> EdgeStore:
+        """The store ``settings.paths`` names (``db_url`` if set, else the ``db_path`` file)."""
+        return cls(
+            backend_for(settings.paths.db_path, settings.paths.db_url),
+            bucket_s=settings.edge.stats_bucket_s,
+            flush_s=settings.edge.store_flush_s,
+            replica=replica,
+        )
+
+    @property
+    def shared(self) -> bool:
+        """Several replicas are expected to write here (the fleet view is published)."""
+        return self.backend.shared
 
     # -- lifecycle -----------------------------------------------------------------------------
-    def _connect(self) -> sqlite3.Connection:
-        conn = sqlite3.connect(self.db_path, timeout=10.0, check_same_thread=False)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=NORMAL")
-        return conn
-
     def start(self) -> None:
         if self._thread is None:
             self._thread = threading.Thread(target=self._writer, name="edge-store", daemon=True)
@@ -166,7 +211,7 @@ class EdgeStore:
             self._thread.join(timeout=10.0)
             self._thread = None
         else:  # never started: write synchronously
-            conn = self._connect()
+            conn = self.backend.connect()
             try:
                 self._flush_buckets(conn)
             finally:
@@ -205,13 +250,14 @@ class EdgeStore:
 
     async def add_episode(self, rec: EpisodeRecord, *, retry_check: bool) -> tuple[int, bool]:
         """Store an episode; returns (id, stored). With ``retry_check`` a report identical to the
-        pair's last stored episode is taken for a client retry and not stored twice."""
+        pair's last stored episode is taken for a client retry and not stored twice (whichever
+        replica stored the first one)."""
         fut = self._future()
         self._requests.put(("episode", rec, retry_check, fut))
         return await fut
 
     async def flush(self) -> None:
-        """Wait until everything recorded so far is in the file."""
+        """Wait until everything recorded so far is in the database."""
         fut = self._future()
         self._requests.put(("flush", fut))
         await fut
@@ -221,6 +267,14 @@ class EdgeStore:
         self._requests.put(("strategy", pair_id, spec, fut))
         await fut
 
+    async def publish_pairs(self, views: list[tuple[str, float | None, str]]) -> FleetSnapshot:
+        """Store this replica's pair views ((pair_id, last_seen, view JSON) each) and read back
+        every replica's, with the stored strategies. A pair's row belongs to the replica that
+        saw its newest frame: another replica's older view of it does not overwrite it."""
+        fut = self._future()
+        self._requests.put(("publish", views, fut))
+        return await fut
+
     def _future(self) -> asyncio.Future[Any]:
         if self._thread is None:
             raise RuntimeError("EdgeStore.start() was not called")
@@ -228,8 +282,33 @@ class EdgeStore:
 
     # -- writer thread -------------------------------------------------------------------------
     def _writer(self) -> None:
-        conn = self._connect()
+        conn: Any = None
         next_flush = time.monotonic() + self.flush_s
+        down_since: float | None = None
+
+        def use(fn: Callable[[Any], Any]) -> Any:
+            """``fn(conn)`` on a live connection (made anew after the database went away)."""
+            nonlocal conn, down_since
+            if conn is None:
+                conn = self.backend.connect()
+                if down_since is not None:
+                    log.warning(
+                        "store %s reachable again after %.1f s",
+                        self.backend.describe(),
+                        time.monotonic() - down_since,
+                    )
+                    down_since = None
+            try:
+                return fn(conn)
+            except Exception:
+                if not self.backend.alive(conn):
+                    with contextlib.suppress(Exception):
+                        conn.close()
+                    conn = None
+                    if down_since is None:
+                        down_since = time.monotonic()
+                raise
+
         try:
             while True:
                 timeout = max(0.0, next_flush - time.monotonic())
@@ -238,46 +317,40 @@ class EdgeStore:
                 except queue.Empty:
                     req = None
                 if req is None or time.monotonic() >= next_flush:
-                    self._safe(conn, self._flush_buckets)
+                    self._safe(use, self._flush_buckets)
                     next_flush = time.monotonic() + self.flush_s
                 if req is None:
                     continue
-                kind = req[0]
-                if kind == "stop":
-                    self._safe(conn, self._flush_buckets)
-                    self._drain_remaining(conn)
+                if req[0] == "stop":
+                    self._safe(use, self._flush_buckets)
+                    self._drain_remaining(use)
                     return
-                self._handle(conn, req)
+                self._handle(use, req)
         finally:
-            conn.close()
+            if conn is not None:
+                conn.close()
 
-    def _drain_remaining(self, conn: sqlite3.Connection) -> None:
+    def _drain_remaining(self, use: Callable[[Callable[[Any], Any]], Any]) -> None:
         while True:
             try:
                 req = self._requests.get_nowait()
             except queue.Empty:
                 return
             if req[0] != "stop":
-                self._handle(conn, req)
+                self._handle(use, req)
 
-    def _handle(self, conn: sqlite3.Connection, req: tuple[Any, ...]) -> None:
+    def _handle(self, use: Callable[[Callable[[Any], Any]], Any], req: tuple[Any, ...]) -> None:
         kind, fut = req[0], req[-1]
         try:
             if kind == "flush":
-                self._flush_buckets(conn)
-                result: Any = None
+                result: Any = use(self._flush_buckets)
             elif kind == "episode":
-                self._flush_buckets(conn)
-                result = self._insert_episode(conn, req[1], req[2])
+                use(self._flush_buckets)
+                result = use(lambda c: self._insert_episode(c, req[1], req[2]))
             elif kind == "strategy":
-                with conn:
-                    conn.execute(
-                        "INSERT INTO pair_strategies (pair_id, strategy, updated_at) "
-                        "VALUES (?, ?, ?) ON CONFLICT(pair_id) DO UPDATE SET "
-                        "strategy=excluded.strategy, updated_at=excluded.updated_at",
-                        (req[1], req[2], time.time()),
-                    )
-                result = None
+                result = use(lambda c: self._save_strategy(c, req[1], req[2]))
+            elif kind == "publish":
+                result = use(lambda c: self._publish(c, req[1]))
             else:  # pragma: no cover - programming error
                 raise ValueError(f"unknown store request {kind!r}")
         except Exception as exc:  # report to the awaiting coroutine, keep the thread alive
@@ -286,46 +359,65 @@ class EdgeStore:
             return
         _resolve(fut, result=result)
 
-    def _safe(self, conn: sqlite3.Connection, fn: Any) -> None:
+    def _safe(self, use: Callable[[Callable[[Any], Any]], Any], fn: Any) -> None:
         try:
-            fn(conn)
+            use(fn)
         except Exception:
             log.exception("store flush failed; will retry with the next flush")
 
-    def _flush_buckets(self, conn: sqlite3.Connection) -> None:
+    @contextlib.contextmanager
+    def _transaction(self, conn: Any) -> Iterator[None]:
+        self.backend.begin(conn)
+        try:
+            yield
+        except BaseException:
+            with contextlib.suppress(Exception):  # a dead connection has nothing to roll back
+                conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    def _x(self, conn: Any, sql: str, args: Iterable[Any] = ()) -> Any:
+        return conn.execute(self.backend.sql(sql), tuple(args))
+
+    def _flush_buckets(self, conn: Any) -> None:
         with self._lock:
             buckets, self._buckets = self._buckets, {}
         if not buckets:
             return
         try:
-            with conn:
-                for key, b in buckets.items():
-                    self._merge_bucket(conn, key, b)
+            with self._transaction(conn):
+                # one key order in every writer: two replicas merging overlapping keys (the ""
+                # pair of invalid frames) lock their rows in the same order, never deadlock
+                for key in sorted(buckets):
+                    self._merge_bucket(conn, key, buckets[key])
                     # hand the GIL back between buckets: a flush of 200 pairs is ~12 ms of
                     # mostly GIL-holding work, and without this the event loop's thread gets
                     # the GIL only every switch interval (5 ms) meanwhile
                     time.sleep(0)
         except Exception:
-            # Put the counts back so that a transient failure (disk full, locked) loses nothing.
+            # Put the counts back so that a transient failure (disk full, locked, database
+            # down) loses nothing: the failed transaction wrote nothing.
             with self._lock:
                 for key, b in buckets.items():
                     cur = self._buckets.setdefault(key, _Bucket())
                     _add_into(cur, b)
             raise
 
-    def _merge_bucket(self, conn: sqlite3.Connection, key: _Key, b: _Bucket) -> None:
-        row = conn.execute(
-            "SELECT slots, k_sum, k_hist, t_up_count, t_up_sum, t_up_hist, late, duplicate, "
-            "invalid, out_of_order, dropped_late FROM slot_stats "
-            "WHERE pair_id=? AND strategy=? AND role=? AND bucket_start=?",
-            key,
-        ).fetchone()
+    def _merge_bucket(self, conn: Any, key: _Key, b: _Bucket) -> None:
         k_hist = np.asarray(b.k_hist, dtype=np.int64)
         t_hist = np.asarray(b.t_up_hist, dtype=np.int64)
         counts = [b.late, b.duplicate, b.invalid, b.out_of_order, b.dropped_late]
+        select = (
+            "SELECT slots, k_sum, k_hist, t_up_count, t_up_sum, t_up_hist, late, duplicate, "
+            f"invalid, out_of_order, dropped_late FROM slot_stats WHERE {_KEY_WHERE}"
+            + self.backend.for_update
+        )
+        row = self._x(conn, select, key).fetchone()
         if row is None:
-            conn.execute(
-                "INSERT INTO slot_stats VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+            cur = self._x(
+                conn,
+                f"INSERT INTO slot_stats ({_SLOT_COLUMNS}) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?) "
+                "ON CONFLICT (pair_id, strategy, role, bucket_start) DO NOTHING",
                 (
                     *key,
                     b.slots,
@@ -337,13 +429,17 @@ class EdgeStore:
                     *counts,
                 ),
             )
-            return
-        k_hist += np.frombuffer(row[2], dtype=np.int64)
-        t_hist += np.frombuffer(row[5], dtype=np.int64)
-        conn.execute(
+            if cur.rowcount == 1:
+                return
+            # another writer created the row since the SELECT: merge into it (locked now)
+            row = self._x(conn, select, key).fetchone()
+        k_hist += np.frombuffer(bytes(row[2]), dtype=np.int64)
+        t_hist += np.frombuffer(bytes(row[5]), dtype=np.int64)
+        self._x(
+            conn,
             "UPDATE slot_stats SET slots=?, k_sum=?, k_hist=?, t_up_count=?, t_up_sum=?, "
-            "t_up_hist=?, late=?, duplicate=?, invalid=?, out_of_order=?, dropped_late=? "
-            "WHERE pair_id=? AND strategy=? AND role=? AND bucket_start=?",
+            f"t_up_hist=?, late=?, duplicate=?, invalid=?, out_of_order=?, dropped_late=? "
+            f"WHERE {_KEY_WHERE}",
             (
                 row[0] + b.slots,
                 row[1] + b.k_sum,
@@ -356,27 +452,29 @@ class EdgeStore:
             ),
         )
 
-    def _insert_episode(
-        self, conn: sqlite3.Connection, rec: EpisodeRecord, retry_check: bool
-    ) -> tuple[int, bool]:
-        if retry_check:
-            last = conn.execute(
-                "SELECT id, seed, outcome, reason, slots FROM episodes WHERE pair_id=? "
-                "ORDER BY id DESC LIMIT 1",
-                (rec.pair_id,),
-            ).fetchone()
-            if last is not None and tuple(last[1:]) == (
-                rec.seed,
-                rec.outcome,
-                rec.reason,
-                rec.slots,
-            ):
-                return int(last[0]), False
-        with conn:
-            cur = conn.execute(
+    def _insert_episode(self, conn: Any, rec: EpisodeRecord, retry_check: bool) -> tuple[int, bool]:
+        with self._transaction(conn):
+            self.backend.lock_pair(conn, rec.pair_id)
+            if retry_check:
+                last = self._x(
+                    conn,
+                    "SELECT id, seed, outcome, reason, slots FROM episodes WHERE pair_id=? "
+                    "ORDER BY id DESC LIMIT 1",
+                    (rec.pair_id,),
+                ).fetchone()
+                if last is not None and tuple(last[1:]) == (
+                    rec.seed,
+                    rec.outcome,
+                    rec.reason,
+                    rec.slots,
+                ):
+                    return int(last[0]), False
+            row = self._x(
+                conn,
                 "INSERT INTO episodes (pair_id, seed, strategy, weights, policy_versions, "
                 "outcome, reason, slots, edge_slots, mean_k_front, mean_k_rear, mean_t_up_s, "
-                "sim_time_s, started_at, ended_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                "sim_time_s, started_at, ended_at, replica) "
+                "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?) RETURNING id",
                 (
                     rec.pair_id,
                     rec.seed,
@@ -393,45 +491,96 @@ class EdgeStore:
                     rec.sim_time_s,
                     rec.started_at,
                     rec.ended_at,
+                    self.replica or None,
                 ),
+            ).fetchone()
+        return int(row[0]), True
+
+    def _save_strategy(self, conn: Any, pair_id: str, spec: str) -> None:
+        with self._transaction(conn):
+            self._x(
+                conn,
+                "INSERT INTO pair_strategies (pair_id, strategy, updated_at) VALUES (?, ?, ?) "
+                "ON CONFLICT (pair_id) DO UPDATE SET strategy=excluded.strategy, "
+                "updated_at=excluded.updated_at",
+                (pair_id, spec, time.time()),
             )
-        return int(cur.lastrowid or 0), True
+
+    def _publish(self, conn: Any, views: list[tuple[str, float | None, str]]) -> FleetSnapshot:
+        now = time.time()
+        if views:
+            with self._transaction(conn):
+                for pair_id, last_seen, view in sorted(views, key=lambda v: v[0]):
+                    self._x(
+                        conn,
+                        "INSERT INTO pair_views (pair_id, replica, last_seen, view, updated_at) "
+                        "VALUES (?, ?, ?, ?, ?) ON CONFLICT (pair_id) DO UPDATE SET "
+                        "replica=excluded.replica, last_seen=excluded.last_seen, "
+                        "view=excluded.view, updated_at=excluded.updated_at "
+                        "WHERE pair_views.replica = excluded.replica "
+                        "OR COALESCE(excluded.last_seen, -1.0) > "
+                        "COALESCE(pair_views.last_seen, -1.0)",
+                        (pair_id, self.replica, last_seen, view, now),
+                    )
+        rows = self._x(
+            conn, "SELECT pair_id, replica, last_seen, view, updated_at FROM pair_views"
+        ).fetchall()
+        strategies = self._x(
+            conn, "SELECT pair_id, strategy, updated_at FROM pair_strategies"
+        ).fetchall()
+        return FleetSnapshot(
+            views=[
+                PairViewRow(
+                    str(p), str(r), None if s is None else float(s), json.loads(v), float(u)
+                )
+                for p, r, s, v, u in rows
+            ],
+            strategies={str(p): (str(s), float(u)) for p, s, u in strategies},
+            taken_at=now,
+        )
 
     # -- reads (call from a worker thread) -----------------------------------------------------
+    @contextlib.contextmanager
+    def _reader(self) -> Iterator[Any]:
+        conn = self.backend.connect()
+        try:
+            yield conn
+        finally:
+            conn.close()
+
     def load_strategies(self) -> dict[str, str]:
-        with self._connect() as conn:
-            return dict(conn.execute("SELECT pair_id, strategy FROM pair_strategies").fetchall())
+        with self._reader() as conn:
+            rows = self._x(conn, "SELECT pair_id, strategy FROM pair_strategies").fetchall()
+        return {str(p): str(s) for p, s in rows}
 
     def episodes(self, pair_id: str | None = None, limit: int = 50) -> list[EpisodeRecord]:
-        sql = "SELECT * FROM episodes"
+        sql = f"SELECT {', '.join(_EPISODE_COLUMNS)} FROM episodes"
         args: list[Any] = []
         if pair_id is not None:
             sql += " WHERE pair_id=?"
             args.append(pair_id)
         sql += " ORDER BY id DESC LIMIT ?"
         args.append(int(limit))
-        conn = self._connect()
-        try:
-            conn.row_factory = sqlite3.Row
-            return [_episode_from_row(r) for r in conn.execute(sql, args)]
-        finally:
-            conn.close()
+        with self._reader() as conn:
+            rows = self._x(conn, sql, args).fetchall()
+        return [_episode_from_row(r) for r in rows]
 
     def stats(
         self, pair_id: str | None = None, strategy: str | None = None, since: float | None = None
     ) -> dict[str, Any]:
-        """Aggregate statistics over the file (call ``flush`` first for up-to-the-moment ones).
+        """Aggregate statistics over the database (every replica's, when it is shared; call
+        ``flush`` first for this replica's up-to-the-moment ones).
 
         ``since`` (unix seconds) filters episodes by end time and slot aggregates by bucket
         (bucket granularity: a bucket counts when it overlaps the window)."""
         where, args = _filters(pair_id, strategy)
-        conn = self._connect()
-        try:
+        with self._reader() as conn:
             ep_where, ep_args = list(where), list(args)
             if since is not None:
                 ep_where.append("ended_at >= ?")
-                ep_args.append(since)
-            rows = conn.execute(
+                ep_args.append(float(since))
+            rows = self._x(
+                conn,
                 "SELECT outcome, reason, COUNT(*) FROM episodes"
                 + _where_sql(ep_where)
                 + " GROUP BY outcome, reason",
@@ -440,15 +589,14 @@ class EdgeStore:
             sl_where, sl_args = list(where), list(args)
             if since is not None:
                 sl_where.append("bucket_start + ? > ?")
-                sl_args.extend([self.bucket_s, since])
-            slot_rows = conn.execute(
+                sl_args.extend([self.bucket_s, float(since)])
+            slot_rows = self._x(
+                conn,
                 "SELECT role, slots, k_sum, k_hist, t_up_count, t_up_sum, t_up_hist, late, "
                 "duplicate, invalid, out_of_order, dropped_late FROM slot_stats"
                 + _where_sql(sl_where),
                 sl_args,
             ).fetchall()
-        finally:
-            conn.close()
         return _summarize(rows, slot_rows)
 
 
@@ -491,8 +639,8 @@ def _where_sql(where: Iterable[str]) -> str:
     return (" WHERE " + " AND ".join(w)) if w else ""
 
 
-def _episode_from_row(r: sqlite3.Row) -> EpisodeRecord:
-    d = dict(r)
+def _episode_from_row(r: tuple[Any, ...]) -> EpisodeRecord:
+    d = dict(zip(_EPISODE_COLUMNS, r, strict=True))
     d["weights"] = json.loads(d["weights"])
     d["policy_versions"] = json.loads(d["policy_versions"])
     return EpisodeRecord(**d)

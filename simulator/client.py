@@ -29,6 +29,7 @@ class WorldState:
     outcome: str  # "", "success" or "failure"
     reason: str
     shm_key: int
+    stale_commands: int = 0  # this episode's commands discarded as older than the one in force
 
     @classmethod
     def from_proto(cls, m: world_pb2.WorldStatus) -> WorldState:
@@ -41,6 +42,7 @@ class WorldState:
             outcome=m.outcome,
             reason=m.reason,
             shm_key=m.shm_key,
+            stale_commands=m.stale_commands,
         )
 
 

@@ -21,16 +21,20 @@ Choices the contract leaves open:
 The same class works in-process and from another process connected to a world opened with
 ``p.SHARED_MEMORY_SERVER`` via ``p.connect(p.SHARED_MEMORY, key=...)``: it only needs a
 physics client id. With shared memory the rays are traced by the server process's threads.
+
+``make_lidar`` picks the caster of ``sim.lidar_backend``: this class (``rayTestBatch``, the
+reference) or ``simulator.embree_lidar.EmbreeLidar`` (the same rays traced by Embree against a
+triangle copy of the world, checked against this class hit for hit).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
 
 import numpy as np
 import pybullet as p
 
-from ugvedge.config import LidarPreset
+from ugvedge.config import LidarPreset, SimSettings
 
 MAX_RAYS_PER_BATCH = 16_383  # pybullet's rayTestBatch limit (MAX_RAY_INTERSECTION_BATCH_SIZE - 1)
 
@@ -140,6 +144,28 @@ class Lidar:
         ranges, valid = self.cast(origin, quat_xyzw, exclude_bodies)
         pts = self.directions[valid] * ranges[valid, None]
         return pts.astype(np.float32)
+
+
+def make_lidar(
+    client_id: int,
+    sim: SimSettings,
+    *,
+    state_key: Callable[[], tuple[object, Hashable]] | None = None,
+) -> Lidar:
+    """The LiDAR of ``sim`` (preset, field of view, ranges, threads) on the caster of
+    ``sim.lidar_backend``. ``state_key`` is used by the Embree caster only (when to rebuild or
+    re-pose its scene; see ``EmbreeLidar``): ``rayTestBatch`` always sees the live world."""
+    kw = {
+        "vfov_deg": sim.lidar_vfov_deg,
+        "min_range_m": sim.lidar_min_range_m,
+        "max_range_m": sim.lidar_max_range_m,
+        "num_threads": sim.lidar_threads,
+    }
+    if sim.lidar_backend == "embree":
+        from simulator.embree_lidar import EmbreeLidar  # imports embreex only when chosen
+
+        return EmbreeLidar(client_id, sim.preset(), state_key=state_key, **kw)
+    return Lidar(client_id, sim.preset(), **kw)
 
 
 def connect_shared_memory(key: int) -> int:

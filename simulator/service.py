@@ -4,27 +4,49 @@ One process serves one pair's world. The PyBullet world is opened as a shared-me
 (key per pair) so UGV processes on this host can cast their own LiDAR rays; ``Scan`` over gRPC
 returns the same points for clients elsewhere. Every bad request is answered with a gRPC status
 and a message; the server never dies of a request.
+
+Requests are registered with lenient deserializers (``ugvedge.lenient_rpc``): bytes that are no
+message of the method's type are answered INVALID_ARGUMENT, as by the edge and the proxy, not
+UNKNOWN. The other refusals: INVALID_ARGUMENT for a bad role, a missing Drive command or a
+non-finite / out-of-range value; FAILED_PRECONDITION for no episode yet, a slot already past or
+closed, or a Drive after the episode ended; OUT_OF_RANGE for a slot that has not begun.
+
+``Status(wait_for_slot, timeout_s, episode)`` returns at once unless ``wait_for_slot`` names a
+later slot of the episode the caller counts in (``episode``, default the current one); then it
+waits until that slot began, the episode ended or another episode started, but never longer
+than the least of ``timeout_s`` (0 = none given), ``service.world_status_max_wait_s`` (the
+server's cap, whatever the request asks) and the caller's own gRPC deadline less
+``STATUS_REPLY_MARGIN_S`` (so the reply, the state at that moment, reaches it in time). A
+non-finite or negative ``timeout_s`` is INVALID_ARGUMENT. A slot beyond the episode's end is
+waited for like any other: the wait ends when the episode does. docs/SIMULATOR.md, "World
+service", has the same rules.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import grpc
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_health.v1 import health, health_pb2
 from grpc_reflection.v1alpha import reflection
 
 from simulator.lockstep import LockStepWorld, SteppableWorld, WorldRequestError, WorldSnapshot
 from ugvedge.config import Settings
 from ugvedge.frames import FrameError, role_from_proto
+from ugvedge.lenient_rpc import add_lenient_service
 from ugvedge.v1 import common_pb2, world_pb2, world_pb2_grpc
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = world_pb2.DESCRIPTOR.services_by_name["World"].full_name  # "ugvedge.v1.World"
+_WORLD = world_pb2.DESCRIPTOR.services_by_name["World"]
+_HEALTH = health_pb2.DESCRIPTOR.services_by_name["Health"]
+# a Status wait ends this long before the caller's deadline, so its reply still reaches it
+STATUS_REPLY_MARGIN_S = 0.1
 
 
 def grpc_options(max_message_bytes: int) -> list[tuple[str, int]]:
@@ -45,6 +67,7 @@ def status_proto(s: WorldSnapshot) -> world_pb2.WorldStatus:
         outcome=s.outcome,
         reason=s.reason,
         shm_key=s.shm_key,
+        stale_commands=s.stale_commands,
     )
 
 
@@ -64,7 +87,7 @@ class WorldServicer(world_pb2_grpc.WorldServicer):
         return await self._call(context, lambda: self._drive(request))
 
     async def Status(self, request, context):  # noqa: N802
-        return await self._call(context, lambda: self._status(request))
+        return await self._call(context, lambda: self._status(request, context.time_remaining()))
 
     async def _reset(self, request: world_pb2.ResetRequest) -> world_pb2.WorldStatus:
         return status_proto(await self.clock.reset(int(request.seed)))
@@ -99,13 +122,30 @@ class WorldServicer(world_pb2_grpc.WorldServicer):
         )
         return status_proto(snap)
 
-    async def _status(self, request: world_pb2.StatusRequest) -> world_pb2.WorldStatus:
+    async def _status(
+        self, request: world_pb2.StatusRequest, time_remaining: float | None
+    ) -> world_pb2.WorldStatus:
+        """The module docstring's Status rules; ``time_remaining``: seconds to the caller's
+        deadline (None: it set none). The clock caps the wait at max_wait_s."""
         wait = int(request.wait_for_slot) or None
         episode = int(request.episode) if request.HasField("episode") else None
-        snap = await self.clock.status(wait, request.timeout_s, episode=episode)
+        timeout = float(request.timeout_s)
+        if not (math.isfinite(timeout) and timeout >= 0):
+            raise WorldRequestError(
+                "INVALID_ARGUMENT", f"timeout_s must be finite and >= 0, got {timeout}"
+            )
+        if wait is not None and time_remaining is not None:
+            budget = time_remaining - STATUS_REPLY_MARGIN_S
+            if budget <= 0:
+                wait = None  # no time to wait: the state now
+            else:
+                timeout = min(timeout, budget) if timeout > 0 else budget
+        snap = await self.clock.status(wait, timeout, episode=episode)
         return status_proto(snap)
 
     async def _call(self, context: grpc.aio.ServicerContext, fn: Callable):
+        """``fn()``'s reply; its WorldRequestError as that status, any other failure INTERNAL.
+        Undecodable requests never get here (answered by the lenient handlers)."""
         try:
             return await fn()
         except WorldRequestError as exc:
@@ -158,9 +198,10 @@ async def start_world_server(
     )
     await clock.start()
     server = grpc.aio.server(options=grpc_options(settings.service.max_message_bytes))
-    world_pb2_grpc.add_WorldServicer_to_server(WorldServicer(clock), server)
+    # lenient deserializers: bytes that are no message get INVALID_ARGUMENT (module docstring)
+    add_lenient_service(WorldServicer(clock), server, _WORLD, answer=True)
     health_servicer = health.aio.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    add_lenient_service(health_servicer, server, _HEALTH, answer=True)
     reflection.enable_server_reflection(
         (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server
     )

@@ -347,16 +347,13 @@ class WarehouseWorld:
         """LiDAR points (N, 3) float32 in ``role``'s robot frame (base_link), own body excluded."""
         self._check_role(role)
         if self._lidar is None:
-            from simulator.lidar import Lidar
+            from simulator.lidar import make_lidar
 
-            s = self.sim
-            self._lidar = Lidar(
-                self.client_id,
-                s.preset(),
-                vfov_deg=s.lidar_vfov_deg,
-                min_range_m=s.lidar_min_range_m,
-                max_range_m=s.lidar_max_range_m,
-                num_threads=s.lidar_threads,
+            # the Embree caster rebuilds its static scene when the layout object changes (every
+            # reset makes a new one) and re-poses the moving bodies once per physics step, so
+            # both roles' scans of a slot share one re-pose; rayTestBatch ignores the key
+            self._lidar = make_lidar(
+                self.client_id, self.sim, state_key=lambda: (self.layout, self._step)
             )
         pos, quat = self.lidar_pose(role)
         pts = self._lidar.scan(pos, quat, exclude_bodies={self._bodies[role]})

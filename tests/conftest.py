@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -119,3 +121,142 @@ def make_tls_files(directory: Path) -> TlsFiles:
 def tls_files(tmp_path_factory: pytest.TempPathFactory) -> TlsFiles:
     pytest.importorskip("cryptography")
     return make_tls_files(tmp_path_factory.mktemp("tls"))
+
+
+# -- a real PostgreSQL server for the shared-store tests -------------------------------------------
+@dataclass(frozen=True)
+class PostgresServer:
+    """A throwaway PostgreSQL cluster on 127.0.0.1 (trust auth for the ``ugvedge`` role)."""
+
+    host: str
+    port: int
+    user: str
+
+    def url(self, database: str = "postgres") -> str:
+        return f"postgresql://{self.user}@{self.host}:{self.port}/{database}"
+
+
+def _postgres_bindir() -> Path | None:
+    """The newest Debian-packaged server (/usr/lib/postgresql/<major>/bin), else one on PATH."""
+    import shutil
+
+    found = sorted(
+        Path("/usr/lib/postgresql").glob("*/bin/postgres"),
+        key=lambda p: int(p.parent.parent.name) if p.parent.parent.name.isdigit() else 0,
+    )
+    if found:
+        return found[-1].parent
+    on_path = shutil.which("postgres")
+    return Path(on_path).parent if on_path else None
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="session")
+def postgres_server() -> Iterator[PostgresServer]:
+    """initdb into a temporary folder and run ``postgres`` on a free loopback port for the
+    session. The server refuses to run as root, so under root it runs as the ``postgres`` OS
+    user Debian's package creates. Skips only where no server binaries are installed
+    (.ci/run installs Debian's ``postgresql``, so CI runs these tests)."""
+    import os
+    import pwd
+    import shutil
+    import signal
+    import subprocess
+    import tempfile
+    import time
+
+    bindir = _postgres_bindir()
+    if bindir is None:
+        pytest.skip(
+            "PostgreSQL server binaries not found (no /usr/lib/postgresql/*/bin/postgres and "
+            "no postgres on PATH): apt-get install postgresql, as .ci/run does"
+        )
+    run_as: dict[str, Any] = {}
+    owner: pwd.struct_passwd | None = None
+    if os.geteuid() == 0:
+        try:
+            owner = pwd.getpwnam("postgres")
+        except KeyError:
+            pytest.skip("running as root and there is no 'postgres' OS user to run the server")
+        run_as = {"user": owner.pw_uid, "group": owner.pw_gid, "extra_groups": []}
+    base = Path(tempfile.mkdtemp(prefix="ugvedge-pg-"))  # under /tmp: reachable by that user
+    data, sock = base / "data", base / "sock"
+    sock.mkdir()
+    if owner is not None:
+        for p in (base, sock):
+            os.chown(p, owner.pw_uid, owner.pw_gid)
+    user = "ugvedge"
+    subprocess.run(
+        [
+            str(bindir / "initdb"),
+            "-D",
+            str(data),
+            "-U",
+            user,
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--no-sync",
+        ],  # fmt: skip
+        check=True,
+        capture_output=True,
+        cwd=base,
+        **run_as,
+    )
+    port = _free_port()
+    log = (base / "server.log").open("wb")
+    proc = subprocess.Popen(
+        [str(bindir / "postgres"), "-D", str(data), "-p", str(port), "-k", str(sock),
+         "-c", "listen_addresses=127.0.0.1", "-c", "fsync=off", "-c", "synchronous_commit=off",
+         "-c", "full_page_writes=off", "-c", "shared_buffers=16MB", "-c", "max_connections=60"],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=base,
+        **run_as,
+    )  # fmt: skip
+    server = PostgresServer("127.0.0.1", port, user)
+    try:
+        import psycopg
+
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                psycopg.connect(server.url(), connect_timeout=2).close()
+                break
+            except psycopg.OperationalError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(
+                        "PostgreSQL did not start: " + (base / "server.log").read_text()[-2000:]
+                    ) from None
+                time.sleep(0.1)
+        yield server
+    finally:
+        proc.send_signal(signal.SIGINT)  # "fast" shutdown: disconnect clients, stop
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        log.close()
+        shutil.rmtree(base, ignore_errors=True)
+
+
+_pg_databases = iter(range(1, 1_000_000))
+
+
+@pytest.fixture
+def pg_url(postgres_server: PostgresServer) -> str:
+    """A new, empty database on the session's PostgreSQL server; its URL."""
+    import psycopg
+
+    name = f"t{next(_pg_databases)}"
+    with psycopg.connect(postgres_server.url(), autocommit=True) as conn:
+        conn.execute(f"CREATE DATABASE {name}")
+    return postgres_server.url(name)

@@ -749,7 +749,10 @@ def run_frontier(
     store.check_run(run_fingerprint(settings, artifacts), resume=resume)
     if not resume:
         store.clear(plan.strategies)
-    tasks = plan.tasks
+    # ``full`` is fixed:k_max by construction (the same strategy, the same episodes): when both
+    # are planned, only fixed:k_max runs and ``full`` reports its records
+    aliases = full_alias(plan, settings)
+    tasks = [t for t in plan.tasks if t[0] not in aliases]
     todo = pending_tasks(tasks, store.load())
     # the workers' pipeline: pi3 is loaded when drl is planned (the worker's own strategy is
     # unused, each task parses its own)
@@ -779,8 +782,22 @@ def run_frontier(
         "out_dir": str(out_dir),
         "n_boot": n_boot,
         "wilson_z": 1.96,
+        "aliases": aliases,
         **(meta or {}),
     }
+    records = store.load()
+    for name, same in aliases.items():
+        records[name] = dict(records.get(same, {}))
     return assemble_frontier(
-        store.load(), plan.strategies, planned=plan.planned, meta=info, n_boot=n_boot
+        records, plan.strategies, planned=plan.planned, meta=info, n_boot=n_boot
     )
+
+
+def full_alias(plan: FrontierPlan, settings: Settings) -> dict[str, str]:
+    """{"full": "fixed:<k_max>"} when both are planned on as many seeds, else {}."""
+    fixed_max = f"fixed:{settings.codec.k_max}"
+    if {"full", fixed_max} <= set(plan.strategies) and plan.episodes["full"] <= plan.episodes[
+        fixed_max
+    ]:
+        return {"full": fixed_max}
+    return {}

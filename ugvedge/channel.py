@@ -31,7 +31,7 @@ Gain modes (``channel.mode``; docs/CHANNEL.md has the figures and the calibratio
 Slots restart at 0 every episode, so one channel seed would give every episode the same gain (and
 loss) sequence. Both the proxy and the in-process pair therefore run the channel of
 ``episode_channel(settings, layout seed)``: the proxy reads the layout seed from the frame
-(``UplinkFrame.episode_seed``), the in-process pair knows it from its reset.
+(``UplinkFrame.emulation.episode_seed``), the in-process pair knows it from its reset.
 
 Randomness: Philox counter-based generators keyed by a BLAKE2b hash of those values, read through
 ``random_raw`` (the raw bit stream of a numpy BitGenerator is guaranteed stable across numpy

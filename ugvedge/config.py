@@ -99,6 +99,13 @@ class SimSettings(BaseModel):
     lidar_min_range_m: float = 0.3
     lidar_max_range_m: float = 30.0
     lidar_threads: int = Field(0, description="rayTestBatch numThreads; 0 = all cores")
+    lidar_backend: Literal["pybullet", "embree"] = Field(
+        "pybullet",
+        description="ray caster of WarehouseWorld.scan: PyBullet's rayTestBatch is the reference"
+        " and the default; embree (embreex, simulator/embree_lidar.py) traces the same rays"
+        " against a triangle copy of the world, and is eligible because it agrees with"
+        " rayTestBatch hit for hit (tests/simulator/test_embree_lidar.py, docs/SIMULATOR.md)",
+    )
     shm_key_base: int = Field(12347, description="PyBullet shared-memory key of pair 0")
 
     @property
@@ -194,9 +201,6 @@ class ChannelSettings(BaseModel):
         "make the shadowing",
     )
     min_distance_m: float = Field(1.0, gt=0, description="d is clipped below this (rayleigh mode)")
-    nominal_distance_m: float = Field(
-        10.0, gt=0, description="rayleigh mode: d where the UGV position is unknown (proxy)"
-    )
     loss_prob: float = Field(0.0, ge=0.0, le=1.0, description="uplink frame loss probability")
     seed: int = 0
 
@@ -262,7 +266,12 @@ class ServiceSettings(BaseModel):
         0.001, ge=0, description="proxy: end each hold by polling the loop for this long"
     )
     proxy_max_hold_s: float = Field(
-        5.0, gt=0, description="proxy: a frame whose T_up exceeds this is dropped (outage)"
+        0.4,
+        gt=0,
+        description="proxy: a frame whose T_up exceeds this is dropped (outage). Below "
+        "edge.slot_deadline_s, so every frame the proxy delivers reaches the edge before its "
+        "slot's deadline and the edge and the in-process pair see the same frames (slot rule "
+        "1); a command 4 slots after its scan is of no use at 10 Hz anyway",
     )
     proxy_max_queued_frames: int = Field(
         64, gt=0, description="proxy: frames held per stream before it is refused"
@@ -408,11 +417,97 @@ class PretrainSettings(BaseModel):
     trace_seed_offset: int = Field(900, ge=0, description="traces: validation seeds from here")
 
 
+class Phase1PpoSettings(BaseModel):
+    """Phase 1 by PPO (`ugvedge train phase1-ppo`, training/phase1_ppo.py): pi1 and pi2 learn
+    together in the same episodes (the paper's Algorithm 1), warm-started from the DAgger
+    students or from scratch. The CLI flags of that command are these fields."""
+
+    seed: int = Field(0, description="episode layouts, k draws, action sampling, init")
+    episodes: int = Field(
+        250, gt=0, description="training episodes per run (the paper: 250), warm-up included"
+    )
+    init: Literal["dagger", "scratch"] = Field(
+        "dagger",
+        description="dagger: start from the registered pi1/pi2 (the DAgger students); scratch: "
+        "fresh policies, no critic warm-up and no behaviour cloning (the evidence for the warm "
+        "start at the same budget)",
+    )
+    lidar_preset: str = Field("light", description="LiDAR preset of the training episodes")
+    episodes_per_update: int = Field(
+        1,
+        gt=0,
+        description="whole episodes per PPO update; 1 = Algorithm 1's 'if episode ends: train'",
+    )
+    n_epochs: int = Field(10, gt=0, description="PPO epochs per update")
+    batch_size: int = Field(64, gt=0, description="PPO minibatch (slots)")
+    learning_rate: float = Field(
+        1e-4, gt=0, description="Adam step of both agents (a fine-tune: 1/3 of SB3's default)"
+    )
+    gamma: float = Field(
+        0.98, gt=0, le=1, description="discount; 0.98 = a ~5 s horizon at 10 Hz, episodes ~25 s"
+    )
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip_range: float = Field(0.2, gt=0)
+    ent_coef: float = Field(0.0, ge=0)
+    vf_coef: float = Field(0.5, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    target_kl: float | None = Field(
+        0.02,
+        gt=0,
+        description="stop an update's epochs once the approximate KL passes 1.5 x this (keeps "
+        "a warm-started actor from being thrown away by one noisy update); None = never",
+    )
+    net_arch: tuple[int, ...] = Field(
+        (256, 256), description="scratch: actor and critic MLP (dagger: the students' own)"
+    )
+    scratch_action_std: float = Field(
+        0.2,
+        gt=0,
+        description="scratch: initial Gaussian std of the [0, 1] actions (SB3's default 1.0 "
+        "would put most samples on the clip bounds); dagger keeps the students' 0.05",
+    )
+    critic_warmup_updates: int = Field(
+        5,
+        ge=0,
+        description="dagger: the first updates fit only the critics, actors frozen (the "
+        "students' value heads were never trained, so their advantages would be noise)",
+    )
+    critic_warmup_epochs: int = Field(
+        30, gt=0, description="epochs per critic warm-up update (value regression only)"
+    )
+    bc_coef: float = Field(
+        1.0,
+        ge=0,
+        description="dagger: weight of the behaviour-cloning MSE toward the expert's labels at "
+        "the first actor update, annealed linearly to 0; scratch uses 0",
+    )
+    bc_anneal_updates: int = Field(
+        100, ge=0, description="actor updates over which the BC weight falls to 0"
+    )
+    checkpoint_every: int = Field(
+        5, gt=0, description="episodes between checkpoints (always on an update boundary)"
+    )
+    val_episodes: int = Field(
+        30, gt=0, description="validation: paired validation seeds per k strategy"
+    )
+    val_strategies: tuple[str, ...] = Field(
+        ("fixed:4", "fixed:16", "fixed:64"),
+        description="validation: k strategies pi1/pi2 are compared under (no pi3: it is "
+        "retrained on top of them, so they must hold for small, middle and large k)",
+    )
+    val_workers: int = Field(2, gt=0, description="validation: evaluation worker processes")
+
+
 class PathSettings(BaseModel):
     """Where artifacts, stored stats and run outputs live."""
 
     models_dir: Path = Path("models")
     db_path: Path = Path("ugvedge.sqlite3")
+    db_url: str | None = Field(
+        None,
+        description="shared store of edge replicas: postgresql://user@host:port/db (password "
+        "in the URL or libpq's PGPASSWORD); None = the SQLite file db_path",
+    )
     runs_dir: Path = Path("runs")
     docs_dir: Path = Path("docs")
 
@@ -435,6 +530,7 @@ class Settings(BaseSettings):
     edge: EdgeSettings = Field(default_factory=EdgeSettings)
     encoder: EncoderSettings = Field(default_factory=EncoderSettings)
     pretrain: PretrainSettings = Field(default_factory=PretrainSettings)
+    phase1_ppo: Phase1PpoSettings = Field(default_factory=Phase1PpoSettings)
     paths: PathSettings = Field(default_factory=PathSettings)
     log_level: str = "INFO"
 

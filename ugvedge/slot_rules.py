@@ -7,7 +7,8 @@ an ``EdgeMemory``, so training sees exactly what the served edge gets. The rules
 
 1. **Which frames reach the edge** (``uplink_drop``): a frame is dropped on the uplink when the
    channel loses it (``channel.loss_prob``) or its T_up is not finite or longer than the longest
-   hold the proxy emulates (``service.proxy_max_hold_s``: an outage).
+   hold the proxy emulates (``service.proxy_max_hold_s``: an outage). The in-process pair calls
+   it, and so does the proxy (``uplink_proxy.link.UplinkModel.admit``).
 2. **A slot the edge answers** (at least one of its frames reached the edge). A present role
    uses its own frame: its decompressed latent, its stamped gain (None when the frame passed no
    proxy) and its stamped T_up (0 when unstamped). A *missing* role uses
@@ -149,31 +150,34 @@ def slot_view(
     changed: a caller remembers each arrival itself, when it arrives. With no frame at all the
     edge never answers the slot (rule 3: ``present`` is empty); the view then says what the edge
     holds for each role, nothing more."""
-    for role in frames:
+    # (on the edge's slot path: one pass over the frames, then one over the roles)
+    present_t_up: list[float] = []
+    for role, arrived in frames.items():
         if role not in ROLES:
             raise ValueError(f"roles must be among {ROLES}, got {role!r}")
-    present = tuple(r for r in ROLES if r in frames)
-    own_t_up = {r: frames[r].t_up_s or 0.0 for r in present}
-    t_up_missing = missing_t_up_s(list(own_t_up.values()))
+        present_t_up.append(arrived.t_up_s or 0.0)
+    t_up_missing = missing_t_up_s(present_t_up)
     latent: dict[str, np.ndarray] = {}
     gain: dict[str, float | None] = {}
     t_up: dict[str, float] = {}
+    present: list[str] = []
     for role in ROLES:
         f = frames.get(role)
-        if f is not None:
-            lat = f.latent
-            latent[role] = lat if lat is not None else memory.latent.get(role, priors[role])
-            gain[role] = f.gain_db
-            t_up[role] = own_t_up[role]
-        else:
+        if f is None:
             latent[role] = memory.latent.get(role, priors[role])
             gain[role] = memory.gain_db.get(role)
             t_up[role] = t_up_missing
+            continue
+        present.append(role)
+        lat = f.latent
+        latent[role] = lat if lat is not None else memory.latent.get(role, priors[role])
+        gain[role] = f.gain_db
+        t_up[role] = f.t_up_s or 0.0
     front = frames.get("front")
-    goal = front.goal if front is not None and front.goal is not None else None
+    goal = front.goal if front is not None else None
     if goal is None:
         goal = memory.goal if memory.goal is not None else NO_GOAL
-    return SlotView(latent=latent, goal=goal, gain_db=gain, t_up_s=t_up, present=present)
+    return SlotView(latent, goal, gain, t_up, tuple(present))
 
 
 def observed_gain_db(gain_db: float | None) -> float:

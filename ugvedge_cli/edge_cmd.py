@@ -30,6 +30,13 @@ def edge(
         Path | None, typer.Option("--models-dir", help="artifacts directory")
     ] = None,
     db: Annotated[Path | None, typer.Option("--db", help="SQLite file (paths.db_path)")] = None,
+    db_url: Annotated[
+        str | None,
+        typer.Option(
+            "--db-url",
+            help="shared store of replicas, postgresql://user@host:port/db (paths.db_url)",
+        ),
+    ] = None,
     strategy: Annotated[
         str | None,
         typer.Option("--strategy", help="default k strategy: drl, fixed:K, random, greedy, full"),
@@ -72,6 +79,7 @@ def edge(
         paths={
             "models_dir": str(models_dir) if models_dir else None,
             "db_path": str(db) if db else None,
+            "db_url": db_url,
         },
         edge={
             "default_strategy": strategy,

@@ -36,7 +36,7 @@ def proxy(
         None, "--loss-prob", help="uplink frame loss probability (default: channel.loss_prob)"
     ),
     mode: str | None = typer.Option(
-        None, "--channel-mode", help="levels or rayleigh (default: channel.mode)"
+        None, "--channel-mode", help="markov, levels or rayleigh (default: channel.mode)"
     ),
     seed: int | None = typer.Option(None, "--channel-seed", help="default: channel.seed"),
     tls_cert: str | None = typer.Option(

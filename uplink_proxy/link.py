@@ -5,9 +5,10 @@ acts on the ``Admission`` it gets back, so the channel decisions are testable on
 identical to the core's ``ShannonChannel`` for the same settings.
 
 Channel realization: a frame travels on the channel of ``episode_channel(settings,
-frame.episode_seed)`` for its pair, the function the in-process pair (training/pair_loop.py) uses
-per episode, so a distributed run sees the same g(t), loss and T_up as the in-process run, every
-episode, and episodes do not share one gain sequence (slots restart at 0 every episode).
+frame.emulation.episode_seed)`` for its pair, the function the in-process pair
+(training/pair_loop.py) uses per episode, so a distributed run sees the same g(t), loss and T_up
+as the in-process run, every episode, and episodes do not share one gain sequence (slots restart
+at 0 every episode).
 
 Rayleigh mode needs the UGV's distance to the access point: the frame's emulation bookkeeping
 carries the UGV's true position (``UplinkFrame.emulation.position``, not counted in N_b), the
@@ -17,17 +18,14 @@ frame travels on (pair, role) comes from its stream's binding, not from the fram
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Literal
 
 from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.config import ChannelSettings
 from ugvedge.frames import FrameError, frame_bits, frame_position
+from ugvedge.slot_rules import DropReason, uplink_drop
 from ugvedge.v1 import edge_pb2
-
-DropReason = Literal["loss", "outage"]
 
 _MAX_CACHED_CHANNELS = 4096  # (pair, episode seed) channels kept; a pair uses one per episode
 
@@ -100,11 +98,7 @@ class UplinkModel:
             sample = ch.sample(role, slot, bits, position)
         except ValueError as exc:
             raise FrameError("INVALID_ARGUMENT", str(exc)) from None
-        drop: DropReason | None = None
-        if ch.lost(role, slot):
-            drop = "loss"
-        elif not math.isfinite(sample.t_up_s) or sample.t_up_s > self.max_hold_s:
-            drop = "outage"
+        drop = uplink_drop(ch.lost(role, slot), sample.t_up_s, self.max_hold_s)
         return Admission(
             pair_id=pair_id,
             role=role,

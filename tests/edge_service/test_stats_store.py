@@ -1,15 +1,31 @@
-"""Statistics math and the SQLite store (off-thread writer, buckets, restart, retries)."""
+"""Statistics math and the store (off-thread writer, buckets, restart, retries), on both back
+ends: the embedded SQLite file and a real PostgreSQL server (tests/conftest.py starts one)."""
 
 from __future__ import annotations
 
 import asyncio
 import sqlite3
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from edge_service.stats import k_percentile, t_up_bin, t_up_percentile, wilson_interval
 from edge_service.store import EdgeStore, EpisodeRecord
+from edge_service.store_backends import Backend, PostgresBackend, SqliteBackend
+
+Location = Callable[[], Backend]
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def location(request: pytest.FixtureRequest, tmp_path: Path) -> Location:
+    """``location()`` -> the back end of one database for this test (the same on every call,
+    so a second store "reopens" it)."""
+    if request.param == "sqlite":
+        return lambda: SqliteBackend(tmp_path / "s.sqlite3")
+    url = request.getfixturevalue("pg_url")
+    return lambda: PostgresBackend(url)
 
 
 def test_wilson_interval_known_values() -> None:
@@ -54,11 +70,9 @@ def _episode(pair: str, seed: int, outcome: str, reason: str) -> EpisodeRecord:
     )
 
 
-def test_store_aggregates_persist_across_reopen(tmp_path) -> None:
-    db = tmp_path / "s.sqlite3"
-
+def test_store_aggregates_persist_across_reopen(location: Location) -> None:
     async def first() -> None:
-        st = EdgeStore(db, bucket_s=60, flush_s=0.05)
+        st = EdgeStore(location(), bucket_s=60, flush_s=0.05)
         st.start()
         for k in (3, 3, 7):
             st.record_slot("p", "drl", "front", k, 0.02)
@@ -77,8 +91,10 @@ def test_store_aggregates_persist_across_reopen(tmp_path) -> None:
         st.close()
 
     asyncio.run(first())
-    assert sqlite3.connect(db).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-    st = EdgeStore(db)
+    backend = location()
+    if isinstance(backend, SqliteBackend):
+        assert sqlite3.connect(backend.path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    st = EdgeStore(backend)
     s = st.stats()
     assert s["episodes"] == 1 and s["success_rate"] == 1.0
     assert s["k"]["front"]["histogram"] == {"3": 2, "7": 1} and s["k"]["front"]["p50"] == 3
@@ -90,10 +106,10 @@ def test_store_aggregates_persist_across_reopen(tmp_path) -> None:
     st.close()  # never started: flushes synchronously, no thread
 
 
-def test_recording_is_cheap_and_off_thread(tmp_path) -> None:
-    """The hot path only touches memory: nothing is in the file until the writer flushes."""
-    st = EdgeStore(tmp_path / "h.sqlite3", flush_s=3600)
+def test_recording_is_cheap_and_off_thread(location: Location) -> None:
+    """The hot path only touches memory: nothing is in the database until the writer flushes."""
+    st = EdgeStore(location(), flush_s=3600)
     st.record_slot("p", "drl", "front", 4, None)
     assert st.stats()["k"]["front"]["frames"] == 0
     st.close()
-    assert EdgeStore(tmp_path / "h.sqlite3").stats()["k"]["front"]["frames"] == 1
+    assert EdgeStore(location()).stats()["k"]["front"]["frames"] == 1

@@ -286,8 +286,9 @@ def test_drive_for_an_older_slot_landing_late_is_dropped_and_counted(
     assert st.slot == 3
     assert server.world_call(lambda w: w.state().front.command) == (0.0, -1.0)
     assert server.running.clock.snapshot().stale_commands == 1
-    stub.Reset(world_pb2.ResetRequest(seed=SEED), timeout=30)  # counted per episode
-    assert server.running.clock.snapshot().stale_commands == 0
+    assert st.stale_commands == 1  # WorldStatus reports it to clients
+    reset = stub.Reset(world_pb2.ResetRequest(seed=SEED), timeout=30)  # counted per episode
+    assert server.running.clock.snapshot().stale_commands == 0 == reset.stale_commands
 
 
 def test_realtime_clock_never_runs_early() -> None:

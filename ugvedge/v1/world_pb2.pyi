@@ -59,7 +59,7 @@ class StatusRequest(_message.Message):
     def __init__(self, wait_for_slot: _Optional[int] = ..., timeout_s: _Optional[float] = ..., episode: _Optional[int] = ...) -> None: ...
 
 class WorldStatus(_message.Message):
-    __slots__ = ("episode", "seed", "slot", "sim_time_s", "done", "outcome", "reason", "shm_key")
+    __slots__ = ("episode", "seed", "slot", "sim_time_s", "done", "outcome", "reason", "shm_key", "stale_commands")
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SLOT_FIELD_NUMBER: _ClassVar[int]
@@ -68,6 +68,7 @@ class WorldStatus(_message.Message):
     OUTCOME_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     SHM_KEY_FIELD_NUMBER: _ClassVar[int]
+    STALE_COMMANDS_FIELD_NUMBER: _ClassVar[int]
     episode: int
     seed: int
     slot: int
@@ -76,4 +77,5 @@ class WorldStatus(_message.Message):
     outcome: str
     reason: str
     shm_key: int
-    def __init__(self, episode: _Optional[int] = ..., seed: _Optional[int] = ..., slot: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., done: _Optional[bool] = ..., outcome: _Optional[str] = ..., reason: _Optional[str] = ..., shm_key: _Optional[int] = ...) -> None: ...
+    stale_commands: int
+    def __init__(self, episode: _Optional[int] = ..., seed: _Optional[int] = ..., slot: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., done: _Optional[bool] = ..., outcome: _Optional[str] = ..., reason: _Optional[str] = ..., shm_key: _Optional[int] = ..., stale_commands: _Optional[int] = ...) -> None: ...
