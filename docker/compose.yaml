@@ -7,6 +7,16 @@
 # shared-memory server costs most of a core even when idle and serves one client at a time
 # (docs/DECISIONS.md). The UGVs still share the world's IPC namespace (ipc: service:world), as
 # the design's shared-memory LiDAR needs, for a PyBullet that serves several clients.
+#
+# Profile `fleet` (`docker compose -f docker/compose.yaml --profile fleet up --build`) adds two
+# edge replicas sharing one PostgreSQL store (edge_service/store.py), each with its own proxy
+# and simulated pair, beside the default stack above (services without a profile always run).
+# The admin API of either fleet edge (:8001, :8002) answers for both pairs (docs/SCALING.md).
+# One proxy per edge: the proxy forwards to one edge, and both UGVs of a pair must reach the
+# same replica. The two pairs split 10 seeds as `ugvedge up --pairs 2 --episodes 10` does (each
+# world in its own container, so both use pair index 0 and are told apart by --pair-id). The
+# store's password is UGVEDGE_PG_PASSWORD (a local default otherwise); the
+# database is not published outside the compose network.
 
 x-ugvedge: &ugvedge
   image: ugvedge:latest
@@ -84,5 +94,145 @@ services:
     environment: *ugv-env
     depends_on: *ugv-deps
 
+  # -- profile fleet -------------------------------------------------------------------------
+  postgres:
+    image: postgres:15
+    profiles: [fleet]
+    environment:
+      POSTGRES_USER: ugvedge
+      POSTGRES_DB: ugvedge
+      POSTGRES_PASSWORD: ${UGVEDGE_PG_PASSWORD:-ugvedge-local}
+    volumes:
+      - pg-data:/var/lib/postgresql/data
+    healthcheck:
+      <<: *health
+      test: ["CMD", "pg_isready", "-U", "ugvedge", "-d", "ugvedge", "-h", "127.0.0.1"]
+
+  edge-a:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["edge"]
+    environment: &fleet-edge-env
+      UGVEDGE_SERVICE__HOST: 0.0.0.0
+      UGVEDGE_PATHS__DB_PATH: /data/ugvedge.sqlite3  # only its admin token file lives here
+      UGVEDGE_PATHS__DB_URL: postgresql://ugvedge@postgres:5432/ugvedge
+      PGPASSWORD: ${UGVEDGE_PG_PASSWORD:-ugvedge-local}  # libpq's own, not in the URL
+    ports:
+      - "8001:8000"
+    volumes:
+      - edge-a-data:/data
+    depends_on: &fleet-edge-deps
+      postgres:
+        condition: service_healthy
+    healthcheck: &edge-health
+      <<: *health
+      test: ["CMD", "ugvedge", "health", "edge"]
+
+  edge-b:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["edge"]
+    environment: *fleet-edge-env
+    ports:
+      - "8002:8000"
+    volumes:
+      - edge-b-data:/data
+    depends_on: *fleet-edge-deps
+    healthcheck: *edge-health
+
+  proxy-a:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["proxy"]
+    environment:
+      UGVEDGE_SERVICE__HOST: 0.0.0.0
+      UGVEDGE_SERVICE__EDGE_HOST: edge-a
+    depends_on:
+      edge-a:
+        condition: service_healthy
+    healthcheck: &proxy-health
+      <<: *health
+      test: ["CMD", "ugvedge", "health", "proxy"]
+
+  proxy-b:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["proxy"]
+    environment:
+      UGVEDGE_SERVICE__HOST: 0.0.0.0
+      UGVEDGE_SERVICE__EDGE_HOST: edge-b
+    depends_on:
+      edge-b:
+        condition: service_healthy
+    healthcheck: *proxy-health
+
+  world-a:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["world", "--pair", "0", "--no-shm"]
+    ipc: shareable
+    environment: &world-env
+      UGVEDGE_SERVICE__HOST: 0.0.0.0
+    healthcheck: &world-health
+      <<: *health
+      test: ["CMD", "ugvedge", "health", "world"]
+
+  world-b:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["world", "--pair", "0", "--no-shm"]
+    ipc: shareable
+    environment: *world-env
+    healthcheck: *world-health
+
+  ugv-front-a:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["ugv", "--role", "front", "--pair", "0", "--scan", "grpc", "--episodes", "5",
+              "--seed-offset", "0", "--seed-step", "2", "--pair-id", "fleet-a"]
+    ipc: service:world-a
+    environment: &ugv-env-a
+      UGVEDGE_SERVICE__WORLD_HOST: world-a
+      UGVEDGE_SERVICE__PROXY_HOST: proxy-a
+    depends_on: &ugv-deps-a
+      world-a:
+        condition: service_healthy
+      proxy-a:
+        condition: service_healthy
+
+  ugv-rear-a:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["ugv", "--role", "rear", "--pair", "0", "--scan", "grpc", "--pair-id", "fleet-a"]
+    ipc: service:world-a
+    environment: *ugv-env-a
+    depends_on: *ugv-deps-a
+
+  ugv-front-b:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["ugv", "--role", "front", "--pair", "0", "--scan", "grpc", "--episodes", "5",
+              "--seed-offset", "1", "--seed-step", "2", "--pair-id", "fleet-b"]
+    ipc: service:world-b
+    environment: &ugv-env-b
+      UGVEDGE_SERVICE__WORLD_HOST: world-b
+      UGVEDGE_SERVICE__PROXY_HOST: proxy-b
+    depends_on: &ugv-deps-b
+      world-b:
+        condition: service_healthy
+      proxy-b:
+        condition: service_healthy
+
+  ugv-rear-b:
+    <<: *ugvedge
+    profiles: [fleet]
+    command: ["ugv", "--role", "rear", "--pair", "0", "--scan", "grpc", "--pair-id", "fleet-b"]
+    ipc: service:world-b
+    environment: *ugv-env-b
+    depends_on: *ugv-deps-b
+
 volumes:
   edge-data:
+  edge-a-data:
+  edge-b-data:
+  pg-data:

@@ -211,15 +211,18 @@ def _same_width(a: str, b: str) -> list[str]:
 
 def strategy_pattern(k_min: int, k_max: int) -> str:
     """The regex of the k strategy specs the admin API takes: the canonical spelling (lower
-    case, no spaces, plain decimals) of what ``edge_service.strategies.parse_strategy`` accepts
-    with this k range. ``fixed:K`` is limited to k_min..k_max and ``budget:MS`` to MS > 0 here,
-    as the parser limits them, so every string the schema allows is a strategy the edge takes
-    (tests/edge_service/test_admin_contract.py checks this against the parser)."""
-    number = r"-?[0-9]+(\.[0-9]+)?"
-    positive = r"[0-9]*[1-9][0-9]*(\.[0-9]+)?|[0-9]+\.[0-9]*[1-9][0-9]*"  # a nonzero digit
+    case, no spaces, decimals with at most a two-digit exponent) of what
+    ``edge_service.strategies.parse_strategy`` accepts with this k range. ``fixed:K`` is held to
+    k_min..k_max and ``budget:MS`` to MS > 0 here, as the parser holds them, and no number can
+    overflow, so every string the schema allows is a strategy the edge takes; the spec the edge
+    reports back (``PairView.strategy``) matches it too unless the edge prints its number with a
+    three-digit exponent (tests/edge_service/test_admin_contract.py checks both)."""
+    exp = r"([eE][-+]?[0-9]{1,2})?"
+    number = rf"-?[0-9]+(\.[0-9]+)?{exp}"
+    positive = rf"([0-9]*[1-9][0-9]*(\.[0-9]+)?|[0-9]+\.[0-9]*[1-9][0-9]*){exp}"  # a nonzero digit
     return (
         rf"^(drl|full|fixed:({int_range_pattern(k_min, k_max)})|random(:-?[0-9]+)?"
-        rf"|greedy(:{number})?|budget:({positive}))$"
+        rf"|greedy(:{number})?|budget:{positive})$"
     )
 
 

@@ -28,6 +28,16 @@ from typing import Any
 # advisory lock keys (PostgreSQL): one for migrations; pairs get a hash in their own range
 _MIGRATION_LOCK = 0x75677665  # "ugve"
 _PAIR_LOCK_SALT = b"ugvedge-pair:"
+# libpq connection parameters a URL may override
+_PG_DEFAULTS: dict[str, str | int] = {
+    "application_name": "ugvedge-edge",
+    "connect_timeout": 10,
+    "keepalives": 1,
+    "keepalives_idle": 10,
+    "keepalives_interval": 5,
+    "keepalives_count": 3,
+    "tcp_user_timeout": 15_000,  # ms: unacknowledged data (a dead server) fails the write
+}
 
 
 class Backend(ABC):
@@ -124,20 +134,20 @@ class PostgresBackend(Backend):
     }
     for_update = " FOR UPDATE"
 
-    def __init__(self, url: str, *, connect_timeout_s: float = 10.0) -> None:
+    def __init__(self, url: str) -> None:
         import psycopg  # only a PostgreSQL store needs it
+        from psycopg.conninfo import conninfo_to_dict, make_conninfo
 
         self._psycopg = psycopg
         self.url = url
-        self.connect_timeout_s = connect_timeout_s
+        given = conninfo_to_dict(url)
+        # what the URL does not set: the writer must notice a server that went away (and the
+        # edge one that is not there at start) in seconds, not after the kernel's TCP timeout
+        defaults = {k: v for k, v in _PG_DEFAULTS.items() if k not in given}
+        self._conninfo = make_conninfo(url, **defaults)
 
     def connect(self) -> Any:
-        return self._psycopg.connect(
-            self.url,
-            autocommit=True,
-            connect_timeout=max(1, round(self.connect_timeout_s)),
-            application_name="ugvedge-edge",
-        )
+        return self._psycopg.connect(self._conninfo, autocommit=True)
 
     def begin(self, conn: Any) -> None:
         conn.execute("BEGIN")

@@ -3,7 +3,8 @@
 Why: ``rayTestBatch`` costs ~12-15 ms per light scan and ~33-47 ms per paper scan on the 2-core
 machine (issue 15), a third of an in-process slot; Embree traces the same rays against a few
 thousand triangles in a fraction of that. PyBullet stays the reference: this caster reproduces
-its hits (``tests/simulator/test_embree_lidar.py`` holds the agreement on recorded world states)
+its hits (``tests/simulator/test_embree_lidar.py`` holds the agreement on recorded world states;
+where they differ by more than 1 mm, the cause is measured ray by ray, see :class:`Agreement`)
 and is selected with ``sim.lidar_backend = "embree"``.
 
 Same rays, same contract. :class:`EmbreeLidar` is a :class:`simulator.lidar.Lidar` whose
@@ -16,18 +17,20 @@ shape, in each link's inertial frame (the frame PyBullet reports collision frame
 with ``getBasePositionAndOrientation`` / ``getLinkState``):
 
 * ``GEOM_BOX``: 12 triangles, exact (Bullet keeps a box's collision margin inside its extents).
-* ``GEOM_MESH``: a convex hull. PyBullet's URDF importer turns every URDF ``<cylinder>`` (the
-  wheels, the LiDAR puck and mast) into a 32-step convex hull reported as ``GEOM_MESH``
-  ``unknown_file``, and a URDF mesh into the convex hull of its vertices. The hull's points come
-  from ``getMeshData``; its faces are found here, and every face is pushed out by Bullet's URDF
-  collision margin (1 mm), because Bullet's ray cast against a hull includes the margin (measured:
-  a wheel's flat face is hit 1 mm outside its vertices). The hull's edges are sharp here where
-  Bullet rounds them with the 1 mm margin: at most 0.4 mm of difference, on edge rays only.
+* ``GEOM_MESH`` named ``unknown_file``: a convex hull. PyBullet's URDF importer turns every URDF
+  ``<cylinder>`` (the wheels, the LiDAR puck and mast) into a 32-step convex hull reported this
+  way. The hull's points come from ``getMeshData``; its faces are found here, and every face is
+  pushed out by Bullet's URDF collision margin (1 mm), because Bullet's ray cast against a hull
+  includes the margin (measured: a wheel's flat face is hit 1 mm outside its points). The hull's
+  edges are sharp here where Bullet rounds them with the 1 mm margin: at most 0.4 mm of
+  difference, on edge rays only.
+* ``GEOM_MESH`` from a mesh file: ``NotImplementedError``. Tried on pybullet_data's
+  ``duck_vhacd.urdf``, the hull of ``getMeshData``'s points does not match what Bullet traces
+  (3.4% of rays disagree), so it is refused rather than approximated.
 * ``GEOM_PLANE``: a square of half-side :data:`PLANE_HALF_EXTENT_M` in the plane (the floor is an
   infinite plane in Bullet; the square covers every ray of a sensor inside the hall).
-* anything else (sphere, capsule, implicit cylinder, heightfield, concave triangle mesh):
-  ``NotImplementedError`` — the warehouse contains none, and a silent approximation would break
-  the hit-for-hit agreement.
+* anything else (sphere, capsule, implicit cylinder, heightfield): ``NotImplementedError`` too;
+  the warehouse contains none, and a silent approximation would break the hit-for-hit agreement.
 
 Static and moving bodies. A body whose base has zero mass and no joints (the floor, the walls and
 shelves compound) is static: its triangles are put in the world frame once per
@@ -44,6 +47,7 @@ micrometres, far below the 1 mm the agreement check allows.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import time
 from collections.abc import Callable, Hashable, Iterable, Sequence
@@ -54,25 +58,27 @@ import numpy as np
 import pybullet as p
 
 from simulator.lidar import Lidar, quat_to_matrix
+from ugvedge.config import LidarPreset
 
 if TYPE_CHECKING:
     from simulator.world import WarehouseWorld
 
 try:  # embreex is a pinned dependency; the import is guarded so the PyBullet path never needs it
+    from embreex import rtcore as _rtc
     from embreex import rtcore_scene as _rtcs
     from embreex.mesh_construction import TriangleMesh as _TriangleMesh
 except ImportError as _err:  # pragma: no cover - depends on the installation
+    _rtc = None
     _rtcs = None
     _TriangleMesh = None
     EMBREEX_IMPORT_ERROR: ImportError | None = _err
 else:
     EMBREEX_IMPORT_ERROR = None
 
-URDF_HULL_MARGIN_M = (
-    0.001  # Bullet's URDF importer margin on convex hulls (gUrdfDefaultCollisionMargin)
-)
+# Bullet's URDF importer margin on convex hulls (gUrdfDefaultCollisionMargin); measured in
+# tests/simulator/test_embree_lidar.py: a wheel's cap is hit 1 mm outside its hull points
+URDF_HULL_MARGIN_M = 0.001
 PLANE_HALF_EXTENT_M = 1000.0
-STATIC_HIT = -2  # body of a static hit when its id is not asked for (EmbreeWorldScene.intersect)
 MAX_HULL_POINTS = 256  # the face search below is brute force (O(n^3)); PyBullet's hulls have 64
 
 # Box corners (unit cube, +-1) and its 12 triangles, outward counter-clockwise.
@@ -244,8 +250,8 @@ def link_triangles(
         elif geom == p.GEOM_PLANE:
             rot, t = _pose_matrix(local_pos, local_orn)
             out.append(plane_triangles(dims, plane_half_extent_m) @ rot.T + t)
-        elif geom == p.GEOM_MESH:
-            # getMeshData gives the hull's points already in the link's inertial frame
+        elif geom == p.GEOM_MESH and filename == b"unknown_file":
+            # a URDF cylinder's hull; getMeshData gives its points in the link's inertial frame
             count, verts = p.getMeshData(
                 body, link, collisionShapeIndex=index, physicsClientId=client_id
             )
@@ -256,8 +262,9 @@ def link_triangles(
             out.append(convex_hull_triangles(np.asarray(verts), URDF_HULL_MARGIN_M))
         else:
             raise NotImplementedError(
-                f"body {body} link {link} shape {index}: geometry type {geom} is not triangulated "
-                "(box, plane and convex mesh are; the warehouse has nothing else)"
+                f"body {body} link {link} shape {index}: geometry type {geom} ({filename!r}) is "
+                "not triangulated (box, plane and URDF-cylinder hull are; the warehouse has "
+                "nothing else)"
             )
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
 
@@ -282,9 +289,9 @@ class EmbreeWorldScene:
         _require_embreex()
         self.client_id = client_id
         self.plane_half_extent_m = float(plane_half_extent_m)
+        self._device = _rtc.EmbreeDevice()  # one device for every scene (each repose makes one)
         self._static: Any = None
         self._static_body = np.zeros(0, dtype=np.int64)
-        self._static_ids: frozenset[int] = frozenset()
         self._static_tris64 = np.zeros((0, 3, 3))
         self._moving_verts64 = np.zeros((0, 3))
         self._dynamic: Any = None
@@ -337,7 +344,6 @@ class EmbreeWorldScene:
         self.moving_triangles = len(mv.body)
         self._static_body = np.concatenate(static_body) if static_body else self._static_body[:0]
         self.static_triangles = len(self._static_body)
-        self._static_ids = frozenset(int(b) for b in np.unique(self._static_body))
         self._static_tris64 = np.concatenate(static_tris) if static_tris else np.zeros((0, 3, 3))
         self._static = self._new_scene(
             self._static_tris64.astype(np.float32) if static_tris else None
@@ -372,59 +378,33 @@ class EmbreeWorldScene:
         rot = quats_to_matrices(orn)
         world = np.einsum("vij,vj->vi", rot[mv.slot], mv.local) + pos[mv.slot]
         self._moving_verts64 = world
-        self._dynamic = _rtcs.EmbreeScene()
+        self._dynamic = _rtcs.EmbreeScene(self._device)
         _TriangleMesh(self._dynamic, world.astype(np.float32), mv.faces)
 
-    @staticmethod
-    def _new_scene(triangles32: np.ndarray | None) -> Any:
+    def _new_scene(self, triangles32: np.ndarray | None) -> Any:
         if triangles32 is None:
             return None
-        scene = _rtcs.EmbreeScene()
+        scene = _rtcs.EmbreeScene(self._device)
         _TriangleMesh(scene, triangles32)
         return scene
 
-    @property
-    def static_bodies(self) -> frozenset[int]:
-        """Bodies in the static scene (whose hits need ``primID`` only if one is excluded)."""
-        return self._static_ids
-
     def intersect(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        length: float,
-        *,
-        static_body_ids: bool = True,
+        self, origins: np.ndarray, directions: np.ndarray, length: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """First hit of each ray ``origin + t * direction, 0 <= t <= length`` (unit directions):
-        ``(t (M,) float32, body (M,) int64)``, ``t = length`` and ``body = -1`` for a miss.
-
-        With ``static_body_ids=False`` a static hit is reported as body ``STATIC_HIT`` (-2)
-        instead of its id: the static pass then runs Embree's distance-only query, about half
-        the cost of the full hit record, which is all a scan needs when it excludes no static
-        body.
-        """
+        ``(t (M,) float32, body (M,) int64)``, ``t = length`` and ``body = -1`` for a miss."""
         o = np.ascontiguousarray(origins, dtype=np.float32)
         d = np.ascontiguousarray(directions, dtype=np.float32)
-        far = np.float32(length)
-        t = np.full(len(o), far, dtype=np.float32)
+        t = np.full(len(o), length, dtype=np.float32)
         body = np.full(len(o), -1, dtype=np.int64)
-        if self._static is not None:
-            if static_body_ids:
-                hit = self._static.run(o, d, t, output=1)
-                prim = hit["primID"]
-                got = prim >= 0
-                body[got] = self._static_body[prim[got]]
-                t = hit["tfar"]
-            else:
-                t = self._static.run(o, d, t, query="DISTANCE")
-                body[t < far] = STATIC_HIT  # a miss leaves tfar at the far limit
-        if self._dynamic is not None:
-            # far limit = the static hit: the moving scene answers only rays it hits nearer
-            hit = self._dynamic.run(o, d, t, output=1)
+        for scene, owner in ((self._static, self._static_body), (self._dynamic, self._moving.body)):
+            if scene is None:
+                continue
+            # the far limit is the hit so far: the moving scene answers only rays it hits nearer
+            hit = scene.run(o, d, t, output=1)
             prim = hit["primID"]
             got = prim >= 0
-            body[got] = self._moving.body[prim[got]]
+            body[got] = owner[prim[got]]
             t = hit["tfar"]
         return t, body
 
@@ -486,7 +466,7 @@ class EmbreeLidar(Lidar):
     def __init__(
         self,
         client_id: int,
-        preset: Any,
+        preset: LidarPreset,
         *,
         vfov_deg: float,
         min_range_m: float,
@@ -507,8 +487,8 @@ class EmbreeLidar(Lidar):
         self.state_key = state_key
         self._episode: object = _NEVER
         self._step: Hashable = _NEVER
-        self.repose_s_total = 0.0  # time spent rebuilding / re-posing, for the timing report
-        self.reposes = 0
+        self.repose_s_total = 0.0  # seconds spent rebuilding / re-posing: the scene-update share
+        self.reposes = 0  # rebuilds + re-poses done
 
     def sync(self) -> None:
         """Bring the Embree scene up to PyBullet's state (see the class docstring)."""
@@ -557,14 +537,13 @@ class EmbreeLidar(Lidar):
         rays = [self._world_rays(origin, quat) for origin, quat, _ in sensors]
         starts = np.concatenate([s for s, _ in rays])
         dirs = np.concatenate([d for _, d in rays])
-        excludes = [list(exclude) for _, _, exclude in sensors]
-        static_ids = any(b in self.scene.static_bodies for ex in excludes for b in ex)
-        t, body = self.scene.intersect(starts, dirs, self._span, static_body_ids=static_ids)
+        t, body = self.scene.intersect(starts, dirs, self._span)
         out = []
         n = self.rays
-        for k, excluded in enumerate(excludes):
+        for k, (_, _, exclude) in enumerate(sensors):
             b = body[k * n : (k + 1) * n]
-            valid = b != -1
+            valid = b >= 0
+            excluded = list(exclude)
             if excluded:
                 valid &= ~np.isin(b, excluded)
             out.append((self.min_range_m + t[k * n : (k + 1) * n].astype(np.float64), valid))
@@ -672,8 +651,9 @@ def compare_cast(
     exclude_bodies: Iterable[int],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
     """Cast one sensor's rays with both casters; return both ``(ranges, valid)`` and a record per
-    disagreeing ray: ray index, both verdicts, ranges and first-hit bodies, PyBullet's hit point,
-    and whether it is grazing (see :class:`Agreement`)."""
+    disagreeing ray: ray index, its cause (see :class:`Agreement`), the verdicts, ranges and
+    first-hit bodies of PyBullet, Embree and the exact float64 intersection, and PyBullet's hit
+    point."""
     excl = list(exclude_bodies)
     r_ref, v_ref = reference.cast(origin, quat_xyzw, excl)
     r_emb, v_emb = embree.cast(origin, quat_xyzw, excl)
@@ -765,17 +745,26 @@ def drive_and_record(
             world.step_slot()
 
 
-def _casters(world: WarehouseWorld, **embree_kw: Any) -> tuple[Lidar, EmbreeLidar]:
+def _casters(world: WarehouseWorld, state_key: StateKey | None = None) -> tuple[Lidar, EmbreeLidar]:
+    """PyBullet's and Embree's caster for ``world``'s LiDAR settings."""
     s = world.sim
-    kw = {
-        "vfov_deg": s.lidar_vfov_deg,
-        "min_range_m": s.lidar_min_range_m,
-        "max_range_m": s.lidar_max_range_m,
-        "num_threads": s.lidar_threads,
-    }
-    return Lidar(world.client_id, s.preset(), **kw), EmbreeLidar(
-        world.client_id, s.preset(), **kw, **embree_kw
+    reference = Lidar(
+        world.client_id,
+        s.preset(),
+        vfov_deg=s.lidar_vfov_deg,
+        min_range_m=s.lidar_min_range_m,
+        max_range_m=s.lidar_max_range_m,
+        num_threads=s.lidar_threads,
     )
+    embree = EmbreeLidar(
+        world.client_id,
+        s.preset(),
+        vfov_deg=s.lidar_vfov_deg,
+        min_range_m=s.lidar_min_range_m,
+        max_range_m=s.lidar_max_range_m,
+        state_key=state_key,
+    )
+    return reference, embree
 
 
 def agreement_on_world(
@@ -837,15 +826,9 @@ def time_scans(world: WarehouseWorld, repeats: int = 20) -> dict[str, Any]:
 
     episode = object()
     steps = itertools.count()
+    # `moving` sees a new step on every sync (re-pose each cast); `fixed` never does (trace only)
     reference, moving = _casters(world, state_key=lambda: (episode, next(steps)))
-    fixed = EmbreeLidar(
-        world.client_id,
-        world.sim.preset(),
-        vfov_deg=world.sim.lidar_vfov_deg,
-        min_range_m=world.sim.lidar_min_range_m,
-        max_range_m=world.sim.lidar_max_range_m,
-        state_key=lambda: (episode, 0),
-    )
+    _, fixed = _casters(world, state_key=lambda: (episode, 0))
     sensors = [(*world.lidar_pose(role), [world.robot_body(role)]) for role in ROLES]
     rebuild = []
     for _ in range(3):
@@ -853,18 +836,16 @@ def time_scans(world: WarehouseWorld, repeats: int = 20) -> dict[str, Any]:
         moving.scene.rebuild()
         rebuild.append(time.perf_counter() - t0)
     fixed.sync()
-    samples: dict[str, list[float]] = {
-        k: []
-        for k in (
-            "pybullet_scan",
-            "embree_scan",
-            "embree_trace",
-            "embree_repose",
-            "pybullet_pair",
-            "embree_pair",
-            "embree_world_pair",
-        )
-    }
+    keys = (
+        "pybullet_scan",
+        "embree_scan",
+        "embree_trace",
+        "embree_repose",
+        "pybullet_pair",
+        "embree_pair",
+        "embree_world_pair",
+    )
+    samples: dict[str, list[float]] = {k: [] for k in keys}
 
     def timed(key: str, fn: Callable[[], object]) -> float:
         t0 = time.perf_counter()
@@ -874,15 +855,19 @@ def time_scans(world: WarehouseWorld, repeats: int = 20) -> dict[str, Any]:
         return dt
 
     for _ in range(repeats):
-        pair = sum(timed("pybullet_scan", lambda s=s: reference.cast(*s)) for s in sensors)
-        samples["pybullet_pair"].append(pair)
-        for s_ in sensors:
-            timed("embree_scan", lambda s=s_: moving.cast(*s))
-        traced = sum(timed("embree_trace", lambda s=s: fixed.cast(*s)) for s in sensors)
+        pybullet_pair = traced = 0.0
+        for sensor in sensors:
+            pybullet_pair += timed("pybullet_scan", functools.partial(reference.cast, *sensor))
+        samples["pybullet_pair"].append(pybullet_pair)
+        for sensor in sensors:
+            timed("embree_scan", functools.partial(moving.cast, *sensor))
+        for sensor in sensors:
+            traced += timed("embree_trace", functools.partial(fixed.cast, *sensor))
         repose = timed("embree_repose", moving.scene.repose)
         samples["embree_world_pair"].append(repose + traced)
         timed("embree_pair", lambda: moving.cast_many(sensors))
     out: dict[str, Any] = {k: 1e3 * float(np.median(v)) for k, v in samples.items()}
+    out |= {f"{k}_min": 1e3 * float(np.min(v)) for k, v in samples.items()}
     out["embree_rebuild"] = 1e3 * float(np.median(rebuild))
     out["speedup_in_world"] = out["pybullet_pair"] / out["embree_world_pair"]
     out["speedup_scan"] = out["pybullet_scan"] / out["embree_scan"]

@@ -58,6 +58,7 @@ from ugvedge.slot_rules import (
     slot_view,
     uplink_drop,
 )
+from ugvedge.stage_clock import StageClock, stage
 
 import_pybullet_quietly()
 from simulator.world import Outcome, PrivilegedState, WarehouseWorld  # noqa: E402
@@ -155,6 +156,7 @@ class InProcessPair:
             settings = settings.model_copy(update={"sim": sim})
         self.settings = settings
         self.encoders = encoders
+        self._stage_clock: StageClock | None = None  # set before the stacks that share it
         self.codecs = codecs  # builds self.stacks: the UGV client's OnboardStack per role
         self.pair_id = pair_id
         self.coherence_slots = int(coherence_slots)
@@ -178,6 +180,8 @@ class InProcessPair:
             r: OnboardStack(r, self.encoders[r], codecs[r], dtype=self.settings.codec.dtype)
             for r in ROLES
         }
+        for st in self.stacks.values():
+            st.stage_clock = self._stage_clock
         # the latent the edge uses for a role before its first frame (the coordinator's priors)
         self.priors = {r: np.asarray(codecs[r].mean, dtype=np.float32) for r in ROLES}
 
@@ -196,6 +200,19 @@ class InProcessPair:
         encs = {r: load_encoder(settings, r, models_dir=models_dir) for r in ROLES}
         codecs = {r: load_role_codec(settings, r, models_dir=models_dir) for r in ROLES}
         return cls(settings, encs, codecs, **kwargs)
+
+    @property
+    def stage_clock(self) -> StageClock | None:
+        """Timing points of `ugvedge bench slot` (ugvedge.stage_clock), shared with the
+        on-board stacks and encoders; ``apply`` ends each slot's record. None (the default):
+        not timed."""
+        return self._stage_clock
+
+    @stage_clock.setter
+    def stage_clock(self, clock: StageClock | None) -> None:
+        self._stage_clock = clock
+        for st in self.stacks.values():
+            st.stage_clock = clock
 
     @property
     def sim(self):  # noqa: ANN201 - SimSettings
@@ -234,7 +251,7 @@ class InProcessPair:
         scan: bool = True,
     ) -> SlotFrames:
         """New episode on layout ``seed``; returns slot 0's frames as the edge sees them."""
-        with quiet_stdout():
+        with quiet_stdout(), stage(self._stage_clock, "reset"):
             self.world.reset(int(seed))
         self.seed = int(seed)
         self.channel = ShannonChannel(
@@ -260,7 +277,11 @@ class InProcessPair:
         w = self.world
         if not scan and encode:
             raise ValueError("encoding needs the scans")
-        scans = {role: w.scan(role) for role in ROLES} if scan else {}
+        scans: dict[str, np.ndarray] = {}
+        if scan:
+            for role in ROLES:
+                with stage(self._stage_clock, f"scan.{role}"):
+                    scans[role] = w.scan(role)
         return self.edge_view(
             scans, w.state(), w.slot, w.sim_time, w.goal_vector(), dict(self._k), encode=encode
         )
@@ -295,6 +316,7 @@ class InProcessPair:
         lost: dict[str, bool] = {}
         arrived: dict[str, Received] = {}  # the frames that reach the edge, as it decodes them
         max_hold_s = self.settings.service.proxy_max_hold_s
+        clock = self._stage_clock
         for role in ROLES:
             stack = self.stacks[role]
             codec = stack.codec
@@ -315,17 +337,20 @@ class InProcessPair:
                 episode_seed=episode_seed,
                 position_xy=pos,
             )
-            bits[role] = frame_bits(frame)
-            gains[role] = self.gain_db(role, slot, pos)
-            tups[role] = self.channel.t_up_s(bits[role], gains[role])
-            drop = uplink_drop(self.channel.lost(role, slot), tups[role], max_hold_s)
+            with stage(clock, f"frame.{role}"):
+                bits[role] = frame_bits(frame)
+            with stage(clock, "channel"):
+                gains[role] = self.gain_db(role, slot, pos)
+                tups[role] = self.channel.t_up_s(bits[role], gains[role])
+                drop = uplink_drop(self.channel.lost(role, slot), tups[role], max_hold_s)
             lost[role] = drop is not None
             if not lost[role]:
-                latent = (
-                    decode_frame_latent(frame, codec, stack.dtype, cs.k_min, cs.k_max)
-                    if encode
-                    else None
-                )
+                with stage(clock, f"codec.{role}"):  # the edge's decode of the frame
+                    latent = (
+                        decode_frame_latent(frame, codec, stack.dtype, cs.k_min, cs.k_max)
+                        if encode
+                        else None
+                    )
                 arrived[role] = Received(latent, frame_goal(frame, role), gains[role], tups[role])
         # the edge's view: what stands in for a dropped frame is ugvedge.slot_rules, as at the
         # pair coordinator, which remembers each frame as it arrives
@@ -360,7 +385,10 @@ class InProcessPair:
             lin, ang = commands[role] if frames.answered else FAILSAFE_COMMAND
             apply_at = command_apply_time(frames.scan_time_s, frames.apply_delay_s[role])
             self.world.set_command(role, lin, ang, apply_at, slot=frames.slot)
-        self.world.step_slot()
+        with stage(self._stage_clock, "physics"):
+            self.world.step_slot()
+        if self._stage_clock is not None:  # the slot ends with its physics
+            self._stage_clock.end_slot(seed=self.seed, slot=frames.slot)
         return self.world.outcome()
 
     def k_after(self, frames: SlotFrames, next_k: tuple[int, int]) -> tuple[int, int]:
@@ -389,7 +417,8 @@ class InProcessPair:
             path="in_process",
             t_ready=time.perf_counter(),
         )
-        infer_batch([job], policies, self.sim, self.settings.channel)
+        with stage(self._stage_clock, "edge_inference"):
+            infer_batch([job], policies, self.sim, self.settings.channel)
         return job
 
     def expert_commands(self, frames: SlotFrames, expert: Any) -> dict[str, tuple[float, float]]:

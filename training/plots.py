@@ -3,7 +3,11 @@ results table.
 
 Fig. 4a-c: average reward per step of each training episode (pi1: r1, pi2: r2, pi3: r3), mean
 over runs with a +-1 std band; with a single run the band is the rolling std over ``window``
-episodes (said in the axis title). Fig. 5: task success per training episode (rolling mean).
+episodes (said in the axis title). Phase-1 runs of ``training.phase1_ppo`` (their CSV has a
+``stage`` column) are PPO learning curves, one curve per initialisation (``init``: the DAgger
+warm start, from scratch), with the end of the critic warm-up and of the BC term marked; a
+DAgger run's CSV (training/phase1.py) is still plotted as its episodes. Fig. 5: task success per
+training episode (rolling mean).
 Fig. 6: mean k^f, k^r per training episode of phase 2. Success vs mean k: every eval JSON given,
 success rate with its Wilson 95% interval against the mean k per UGV.
 """
@@ -48,6 +52,33 @@ def _plot_band(ax: Any, series: list[np.ndarray], window: int, label: str, color
     return how
 
 
+def _by_init(runs: list[list[dict]]) -> dict[str, list[list[dict]]]:
+    """Phase-1 PPO runs grouped by their initialisation (the CSV's ``init`` column)."""
+    out: dict[str, list[list[dict]]] = {}
+    for rows in runs:
+        out.setdefault(rows[0].get("init", "?"), []).append(rows)
+    return out
+
+
+def _plot_ppo_curves(ax: Any, runs: list[list[dict]], key: str, window: int) -> list[str]:
+    """One band per initialisation (over its runs, or rolling for one run); dotted lines where
+    the critic warm-up ends and where the BC weight reaches 0 (first run of each group)."""
+    hows = []
+    for i, (init, rs) in enumerate(sorted(_by_init(runs).items())):
+        color = ("C0", "C3", "C2", "C4")[i % 4]
+        seeds = ",".join(sorted({r[0]["seed"] for r in rs}, key=int))
+        how = _plot_band(ax, _series(rs, key), window, f"{init} init (seeds {seeds})", color)
+        hows.append(f"{init}: {how}")
+        first = rs[0]
+        ppo = [int(r["episode"]) for r in first if r["stage"] == "ppo"]
+        if ppo and ppo[0] > 0:
+            ax.axvline(ppo[0], color=color, ls=":", lw=1, label=f"{init}: critic warm-up ends")
+        bc = [int(r["episode"]) for r in first if r["stage"] == "ppo" and float(r["bc_weight"]) > 0]
+        if bc:
+            ax.axvline(bc[-1] + 1, color=color, ls="--", lw=1, label=f"{init}: BC weight reaches 0")
+    return hows
+
+
 def make_figures(
     phase1_runs: list[Path],
     phase2_runs: list[Path],
@@ -82,9 +113,24 @@ def make_figures(
         plt.close(fig)
         written[name] = str(path)
 
+    ppo1 = [rows for rows in p1 if rows and "stage" in rows[0]]
+    if ppo1:
+        for name, key, title in (
+            ("fig4a_reward_pi1.png", "reward1_per_step", "Fig. 4a: pi1 (front), r1 per step"),
+            ("fig4b_reward_pi2.png", "reward2_per_step", "Fig. 4b: pi2 (rear), r2 per step"),
+        ):
+            fig, ax = plt.subplots(figsize=(6, 3.6))
+            hows = _plot_ppo_curves(ax, ppo1, key, window)
+            ax.set_xlabel("training episode")
+            ax.set_ylabel("average reward per step")
+            ax.legend(fontsize=7)
+            ax.set_title(f"{title}, PPO learning curves\n({'; '.join(hows)})", fontsize=8)
+            save(fig, name)
+    dagger1 = [rows for rows in p1 if rows and "stage" not in rows[0]]
+    old1 = [] if ppo1 else dagger1  # DAgger episodes only when no PPO run is given
     for name, key, runs, title, color in (
-        ("fig4a_reward_pi1.png", "reward1_per_step", p1, "pi1 (front): r1 per step", "C0"),
-        ("fig4b_reward_pi2.png", "reward2_per_step", p1, "pi2 (rear): r2 per step", "C1"),
+        ("fig4a_reward_pi1.png", "reward1_per_step", old1, "pi1 (front): r1 per step", "C0"),
+        ("fig4b_reward_pi2.png", "reward2_per_step", old1, "pi2 (rear): r2 per step", "C1"),
         ("fig4c_reward_pi3.png", "reward3_per_step", p2, "pi3 (k): r3 per step", "C2"),
     ):
         series = _series(runs, key)
@@ -99,8 +145,13 @@ def make_figures(
 
     if p1 or p2:
         fig, ax = plt.subplots(figsize=(6, 3.6))
+        groups5 = [
+            (rs, f"phase 1 (PPO, {init} init)", f"C{i}")
+            for i, (init, rs) in enumerate(_by_init(ppo1).items())
+        ]
         for runs, label, color in (
-            (p1, "phase 1 (DAgger episodes)", "C0"),
+            *groups5,
+            (dagger1, "phase 1 (DAgger episodes)", "C4"),
             (p2, "phase 2 (PPO pi3 episodes)", "C2"),
         ):
             series = _series(runs, "success")

@@ -24,14 +24,21 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 from ugv_client.link import EdgeLink, LinkDown
 from ugv_client.onboard import OnboardStack
 from ugv_client.robot import Command, RobotError, SimRobot, SlotInfo
 from ugvedge.config import Settings
+from ugvedge.frames import frame_bits
+from ugvedge.stage_clock import StageClock
 
 log = logging.getLogger(__name__)
+
+# Called once per driven slot with that slot's timing record (``UgvClient`` docstring).
+SlotHook = Callable[[dict[str, Any]], None]
 
 
 @dataclass
@@ -66,7 +73,16 @@ class ClientStats:
 
 
 class UgvClient:
-    """Runs one UGV until its episode plan is done (front) or it is stopped."""
+    """Runs one UGV until its episode plan is done (front) or it is stopped.
+
+    ``slot_hook`` (`ugvedge bench slot`, ``ugvedge ugv --slot-timings``): after each driven slot
+    it gets a dict with the slot's identity (episode, seed, slot, role, k, bits, points), the
+    ``time.perf_counter`` stamps of scan start (``t_scan``), scan done (``t_scanned``), frame
+    built and handed to the link (``t_framed``), its downlink in (``t_downlink``) and drive
+    done (``t_driven``), the stamped ``t_up_s`` the downlink echoes, and the on-board stages'
+    seconds (``stages``: preprocess, encode, codec, frame; ugvedge.stage_clock). On Linux
+    perf_counter is CLOCK_MONOTONIC, one clock for every process of the host, so the stamps
+    line up with the world's. Without a hook nothing is recorded."""
 
     def __init__(
         self,
@@ -76,6 +92,7 @@ class UgvClient:
         stack: OnboardStack,
         link: EdgeLink,
         plan: EpisodePlan | None = None,
+        slot_hook: SlotHook | None = None,
     ) -> None:
         if plan is not None and robot.role != "front":
             raise ValueError("only the front UGV drives episodes (it reports them to the edge)")
@@ -92,6 +109,9 @@ class UgvClient:
         self._next_episode = 0
         self._pending_report: SlotInfo | None = None
         self._episode_active = False
+        self.slot_hook = slot_hook
+        if slot_hook is not None:
+            stack.stage_clock = StageClock()
 
     async def run(self) -> ClientStats:
         """Until the plan is done (front) or cancelled; a cancel still commands zero velocity."""
@@ -171,6 +191,8 @@ class UgvClient:
             position_xy=scan.position_xy,
         )
         t2 = time.perf_counter()
+        clock = self.stack.stage_clock if self.slot_hook is not None else None
+        onboard = clock.take() if clock is not None else {}  # this step's stages only
         await self.link.send(step.frame)
         self.stats.frames_sent += 1
         self.stats.awaiting_downlink = True
@@ -193,6 +215,25 @@ class UgvClient:
         await self.robot.drive(cmd, dl.t_up_s)
         t4 = time.perf_counter()
         self.stats.slots += 1
+        if self.slot_hook is not None:
+            self.slot_hook(
+                {
+                    "role": self.role,
+                    "episode": info.episode,
+                    "seed": info.seed,
+                    "slot": info.slot,
+                    "k": self.k,
+                    "bits": frame_bits(step.frame),
+                    "points": len(scan.points),
+                    "t_scan": t0,
+                    "t_scanned": t1,
+                    "t_framed": t2,
+                    "t_downlink": t3,
+                    "t_driven": t4,
+                    "t_up_s": dl.t_up_s,
+                    "stages": onboard,
+                }
+            )
         log.debug(
             "%s slot %d: scan %.1f ms (%d pts), encode %.1f ms, lsa+frame %.2f ms, k %d, "
             "%d bits, round trip %.1f ms (T_up %.1f ms), drive %.1f ms",

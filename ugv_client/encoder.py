@@ -19,6 +19,7 @@ import torch
 from ugv_client.pointnet import PointNetConfig, PointNetEncoder, fold_batchnorm, pad_clouds
 from ugv_client.scan_preprocess import ScanPreprocessor
 from ugvedge.config import ROLES, Settings
+from ugvedge.stage_clock import StageClock, stage
 
 CHECKPOINT_FORMAT = "ugvedge.pointnet_encoder/1"
 
@@ -46,6 +47,8 @@ class OnboardEncoder:
         self.preprocessor = preprocessor
         self.trained = trained
         self.meta = dict(meta or {})
+        # timing points of `ugvedge bench slot` (ugvedge.stage_clock); None: not timed
+        self.stage_clock: StageClock | None = None
 
     @property
     def role(self) -> str:
@@ -79,8 +82,11 @@ class OnboardEncoder:
 
     def encode_batch(self, scans: Sequence[np.ndarray]) -> np.ndarray:
         """Scans of any sizes -> (B, latent_dim); equal to encoding them one by one."""
-        clouds = [torch.from_numpy(self.preprocess(s)) for s in scans]
-        return self.encode_clouds(clouds)
+        clock = self.stage_clock
+        with stage(clock, f"preprocess.{self.role}"):
+            clouds = [torch.from_numpy(self.preprocess(s)) for s in scans]
+        with stage(clock, f"encode.{self.role}"):  # the network forward
+            return self.encode_clouds(clouds)
 
     def encode_clouds(self, clouds: Sequence[torch.Tensor]) -> np.ndarray:
         """Already-preprocessed (M_i, 3) clouds -> (B, latent_dim) float32."""

@@ -21,6 +21,7 @@ from ugv_client.encoder import OnboardEncoder
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import ROLES, Settings
 from ugvedge.frames import StreamBinding, build_uplink_frame
+from ugvedge.stage_clock import StageClock, stage
 from ugvedge.v1 import edge_pb2
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,7 @@ class OnboardStack:
         self.encoder = encoder
         self.codec = codec
         self.dtype = dtype
+        self._stage_clock: StageClock | None = None
 
     @classmethod
     def from_artifacts(
@@ -88,6 +90,17 @@ class OnboardStack:
             encoder = OnboardEncoder.untrained(settings, role)
         codec = load_role_codec(settings, role, models_dir=models_dir)
         return cls(role, encoder, codec, dtype=settings.codec.dtype)
+
+    @property
+    def stage_clock(self) -> StageClock | None:
+        """Timing points of `ugvedge bench slot` (ugvedge.stage_clock), shared with the
+        encoder; None (the default): not timed."""
+        return self._stage_clock
+
+    @stage_clock.setter
+    def stage_clock(self, clock: StageClock | None) -> None:
+        self._stage_clock = clock
+        self.encoder.stage_clock = clock
 
     @property
     def encoder_version(self) -> str:
@@ -132,16 +145,19 @@ class OnboardStack:
         """x -> its first k LSA coefficients -> the slot's UplinkFrame (no channel stamp);
         ``episode_seed`` is the world's layout seed of the episode the scan belongs to,
         ``position_xy`` the UGV's true position (emulator bookkeeping, rayleigh mode)."""
-        z = self.codec.encode(latent, int(k))
-        return build_uplink_frame(
-            role=self.role,
-            slot=slot,
-            latent_z=z,
-            dtype=self.dtype,
-            goal=goal if self.role == "front" else None,
-            episode_seed=episode_seed,
-            position_xy=position_xy,
-        )
+        clock = self._stage_clock
+        with stage(clock, f"codec.{self.role}"):
+            z = self.codec.encode(latent, int(k))
+        with stage(clock, f"frame.{self.role}"):
+            return build_uplink_frame(
+                role=self.role,
+                slot=slot,
+                latent_z=z,
+                dtype=self.dtype,
+                goal=goal if self.role == "front" else None,
+                episode_seed=episode_seed,
+                position_xy=position_xy,
+            )
 
     def step(
         self,

@@ -101,10 +101,11 @@ class SimSettings(BaseModel):
     lidar_threads: int = Field(0, description="rayTestBatch numThreads; 0 = all cores")
     lidar_backend: Literal["pybullet", "embree"] = Field(
         "pybullet",
-        description="ray caster of WarehouseWorld.scan: PyBullet's rayTestBatch is the reference"
-        " and the default; embree (embreex, simulator/embree_lidar.py) traces the same rays"
-        " against a triangle copy of the world, and is eligible because it agrees with"
-        " rayTestBatch hit for hit (tests/simulator/test_embree_lidar.py, docs/SIMULATOR.md)",
+        description="ray caster of WarehouseWorld.scan. pybullet (rayTestBatch) is the default"
+        " because it is the reference; embree (embreex, simulator/embree_lidar.py, ~8x faster at"
+        " the light preset, ~14x at paper) traces the same rays against a triangle copy of the"
+        " world and is eligible once its agreement check against rayTestBatch passes"
+        " (tests/simulator/test_embree_lidar.py; figures in docs/SIMULATOR.md)",
     )
     shm_key_base: int = Field(12347, description="PyBullet shared-memory key of pair 0")
 
@@ -466,11 +467,12 @@ class Phase1PpoSettings(BaseModel):
         description="scratch: initial Gaussian std of the [0, 1] actions (SB3's default 1.0 "
         "would put most samples on the clip bounds); dagger keeps the students' 0.05",
     )
-    critic_warmup_updates: int = Field(
+    critic_warmup_rollouts: int = Field(
         5,
         ge=0,
-        description="dagger: the first updates fit only the critics, actors frozen (the "
-        "students' value heads were never trained, so their advantages would be noise)",
+        description="dagger: the first this many rollouts (updates) fit only the critics, "
+        "actors frozen (the students' value heads were never trained, so their advantages "
+        "would be noise); scratch uses 0",
     )
     critic_warmup_epochs: int = Field(
         30, gt=0, description="epochs per critic warm-up update (value regression only)"

@@ -1,6 +1,11 @@
-"""`ugvedge train phase1 | phase2 | all`: the served policies (registered on the train sub-app).
+"""`ugvedge train phase1 | phase1-ppo | phase1-ppo-validate | phase2 | all`: the served policies
+(registered on the train sub-app).
 
 phase1: DAgger from the privileged expert into SB3 PPO pi1/pi2 (training/phase1.py);
+phase1-ppo: pi1 and pi2 by PPO in the same episodes, warm-started from the DAgger students or
+from scratch (training/phase1_ppo.py; its flags are the fields of settings.phase1_ppo and it
+never writes models/); phase1-ppo-validate: the registered pi1/pi2 against runs' PPO pi1/pi2 on
+paired validation seeds, and with --promote the one explicit step that ships a run;
 phase2: PPO pi3 on KSelect-v0 with pi1*, pi2* frozen (training/phase2.py). Each writes its run
 under runs/ (checkpoints, episodes.csv, TensorBoard) and, unless --no-register, copies the
 chosen policies to models/pi{1,2,3}.zip and registers them in models/manifest.json with the
@@ -348,3 +353,308 @@ def train_all_cmd(
         untrained=False,
     )
     write_json({"phase1": p1, "phase2": p2}, json_path)
+
+
+# --------------------------------------------------------------------------- phase 1 by PPO
+def _cli_type(annotation: Any) -> tuple[Any, Any, str]:
+    """(click-facing type, parser of the flag's value, help suffix) of a settings field's type.
+
+    Scalars map to themselves; a Literal to a string that the settings model validates; an
+    optional X to X (None stays reachable through --set); a tuple to a comma-separated list."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if annotation in (int, float, str, bool):
+        return annotation, lambda v: v, ""
+    if origin is typing.Literal:
+        return str, lambda v: v, f" (one of: {', '.join(map(str, args))})"
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _cli_type(inner[0])
+    if origin is tuple and args:
+        elem = args[0]
+        return (
+            str,
+            lambda v: [elem(x.strip()) for x in str(v).split(",") if x.strip()],
+            " (comma-separated)",
+        )
+    raise TypeError(f"no command-line form for a settings field of type {annotation!r}")
+
+
+def settings_flags(
+    section: str,
+    model: Any,
+    *,
+    only: tuple[str, ...] | None = None,
+    exclude: tuple[str, ...] = (),
+) -> Any:
+    """Decorator: one flag per field of the settings section ``model`` (``--field-name``), its
+    help and default taken from the field, so a default lives only in ugvedge/config.py. The
+    command receives the set flags as ``settings_overrides`` ({section: {field: value}}) for
+    ``settings_from``; an unset flag (None) keeps the configured value."""
+    import functools
+    import inspect
+
+    def deco(fn: Any) -> Any:
+        own = list(inspect.signature(fn, eval_str=True).parameters.values())
+        generated: list[inspect.Parameter] = []
+        parsers: dict[str, Any] = {}
+        for name, f in model.model_fields.items():
+            if (only is not None and name not in only) or name in exclude:
+                continue
+            typ, parse, extra = _cli_type(f.annotation)
+            default = f.default
+            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+            opt = typer.Option(
+                "--" + name.replace("_", "-"),
+                help=f"{f.description or name}{extra}; setting {section}.{name}, default {shown}",
+                show_default=False,
+            )
+            generated.append(
+                inspect.Parameter(
+                    name,
+                    inspect.Parameter.KEYWORD_ONLY,
+                    default=None,
+                    annotation=Annotated[typ | None, opt],
+                )
+            )
+            parsers[name] = parse
+
+        @functools.wraps(fn)
+        def wrapper(ctx: typer.Context, **kw: Any) -> Any:
+            vals = {n: parsers[n](kw[n]) for n in parsers if kw.get(n) is not None}
+            for n in parsers:
+                kw.pop(n, None)
+            return fn(ctx, settings_overrides={section: vals}, **kw)
+
+        rest = [
+            p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+            for p in own[1:]
+            if p.name != "settings_overrides"
+        ]
+        params = [own[0], *generated, *rest]
+        wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        del wrapper.__wrapped__  # typer reads __signature__, not fn's own
+        return wrapper
+
+    return deco
+
+
+_VAL_FIELDS = ("val_episodes", "val_strategies", "val_workers")
+
+
+def _registered_pair_paths(settings: Any) -> dict[str, str]:
+    from ugvedge.artifacts import ArtifactError, ArtifactStore
+
+    store = ArtifactStore(settings.paths.models_dir)
+    names = settings.edge.policy_artifacts
+    try:
+        return {pi: str(store.path(names[pi])) for pi in ("pi1", "pi2")}
+    except ArtifactError as exc:
+        fail(f"the registered pi1/pi2 are needed: {exc} (or pass --pi1/--pi2)")
+
+
+def _default_run_dir(settings: Any) -> Path:
+    c = settings.phase1_ppo
+    return Path(settings.paths.runs_dir) / f"phase1_ppo_{c.init}_s{c.seed}"
+
+
+def _phase1_ppo_settings() -> Any:
+    from ugvedge.config import Phase1PpoSettings
+
+    return Phase1PpoSettings
+
+
+@app.command("phase1-ppo")
+@settings_flags("phase1_ppo", _phase1_ppo_settings(), exclude=_VAL_FIELDS)
+def train_phase1_ppo_cmd(
+    ctx: typer.Context,
+    settings_overrides: dict[str, Any],
+    pi1: Annotated[
+        Path | None, typer.Option("--pi1", help="warm start pi1 zip (default: registered)")
+    ] = None,
+    pi2: Annotated[
+        Path | None, typer.Option("--pi2", help="warm start pi2 zip (default: registered)")
+    ] = None,
+    run_dir: Annotated[
+        Path | None,
+        typer.Option("--run-dir", help="default: <runs_dir>/phase1_ppo_<init>_s<seed>"),
+    ] = None,
+    untrained: Annotated[
+        bool, typer.Option("--untrained", help="tests: untrained encoders, dev codec")
+    ] = False,
+    json_path: Annotated[str | None, typer.Option("--json", help="summary JSON")] = None,
+) -> None:
+    """Phase 1 by PPO: pi1 and pi2 learn in the same episodes (Algorithm 1), warm-started from
+    the registered DAgger students (--init dagger: critics fitted first, BC term annealed) or
+    from scratch. Rerunning the same command resumes from the last checkpoint; writes nothing
+    to models/ (ship with `ugvedge train phase1-ppo-validate --promote`)."""
+    from training.phase1_ppo import train_phase1_ppo
+    from ugv_client.artifacts_loader import ModelArtifactError
+    from ugvedge.artifacts import ArtifactError
+
+    settings = settings_from(ctx, **settings_overrides)
+    cfg = settings.phase1_ppo
+    try:
+        settings.sim.preset(cfg.lidar_preset)
+    except ValueError as exc:
+        fail(str(exc))
+    init_paths = None
+    if cfg.init == "dagger":
+        if (pi1 is None) != (pi2 is None):
+            fail("--pi1 and --pi2 go together")
+        init_paths = (
+            {"pi1": str(pi1), "pi2": str(pi2)} if pi1 and pi2 else _registered_pair_paths(settings)
+        )
+    rd = run_dir or _default_run_dir(settings)
+    typer.echo(
+        f"phase1-ppo: {cfg.init}, seed {cfg.seed}, {cfg.episodes} episodes -> {rd}", err=True
+    )
+    try:
+        out = train_phase1_ppo(
+            settings, rd, init_paths=init_paths, untrained=untrained, command=_command_line()
+        )
+    except (RuntimeError, ValueError, ArtifactError, ModelArtifactError) as exc:
+        fail(str(exc))
+    typer.echo(
+        f"phase1-ppo: {out['episodes_done']} episodes, {out['updates']} updates, "
+        f"{out['wall_s_per_episode']:.2f} s per episode, training success "
+        f"{out['training_success_rate']:.0%} -> {out['final_dir']}",
+        err=True,
+    )
+    write_json(out, json_path)
+
+
+def _method(state: dict[str, Any]) -> str:
+    c = state["config"]
+    if c["init"] == "scratch":
+        return "PPO from scratch, pi1 and pi2 in the same episodes (Algorithm 1, phase 1)"
+    return (
+        "PPO, pi1 and pi2 in the same episodes (Algorithm 1, phase 1), warm-started from the "
+        f"DAgger students: critics fitted {c['critic_warmup_rollouts']} rollouts with the actors "
+        f"frozen, BC toward the expert's labels annealed from {c['bc_coef']} to 0 over "
+        f"{c['bc_anneal_updates']} actor updates"
+    )
+
+
+@app.command("phase1-ppo-validate")
+@settings_flags("phase1_ppo", _phase1_ppo_settings(), only=(*_VAL_FIELDS, "lidar_preset"))
+def validate_phase1_ppo_cmd(
+    ctx: typer.Context,
+    settings_overrides: dict[str, Any],
+    run_dirs: Annotated[
+        list[Path], typer.Option("--run-dir", help="phase1-ppo run dir(s); repeatable")
+    ],
+    baseline_pi1: Annotated[
+        Path | None, typer.Option("--baseline-pi1", help="baseline pi1 (default: registered)")
+    ] = None,
+    baseline_pi2: Annotated[
+        Path | None, typer.Option("--baseline-pi2", help="baseline pi2 (default: registered)")
+    ] = None,
+    promote: Annotated[
+        bool,
+        typer.Option(
+            "--promote",
+            help="copy the (single) run's final pi1/pi2 to models/ and register them, if they "
+            "validate at least as well as the baseline (pooled successes)",
+        ),
+    ] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="--promote even if the baseline validates better")
+    ] = False,
+    untrained: Annotated[bool, typer.Option("--untrained", help="tests only")] = False,
+    json_path: Annotated[str | None, typer.Option("--json", help="validation JSON")] = None,
+) -> None:
+    """Validate the registered pi1/pi2 (the DAgger students) and each run's final PPO pi1/pi2
+    on the same validation seeds under each validation k strategy (paired, Wilson CIs, McNemar
+    against the baseline); writes <run-dir>/validation.json. --promote ships one run."""
+    import json
+
+    from training.phase1_ppo import validate_phase1
+
+    settings = settings_from(ctx, **settings_overrides)
+    if (baseline_pi1 is None) != (baseline_pi2 is None):
+        fail("--baseline-pi1 and --baseline-pi2 go together")
+    if promote and len(run_dirs) != 1:
+        fail("--promote takes exactly one --run-dir")
+    if promote and untrained:
+        fail("--untrained runs are for tests; they are never registered")
+    base = (
+        {"pi1": str(baseline_pi1), "pi2": str(baseline_pi2)}
+        if baseline_pi1 and baseline_pi2
+        else _registered_pair_paths(settings)
+    )
+    candidates: dict[str, dict[str, str]] = {"baseline": base}
+    states: dict[str, dict[str, Any]] = {}
+    for rd in run_dirs:
+        final = rd / "final"
+        if not all((final / f"{pi}.zip").exists() for pi in ("pi1", "pi2")):
+            fail(f"{rd}: no final/pi1.zip, pi2.zip (has the run finished?)")
+        name = rd.name if rd.name not in candidates else str(rd)
+        candidates[name] = {pi: str(final / f"{pi}.zip") for pi in ("pi1", "pi2")}
+        states[name] = json.loads((rd / "summary.json").read_text())
+    try:
+        result = validate_phase1(settings, candidates, untrained=untrained)
+    except (RuntimeError, ValueError) as exc:
+        fail(str(exc))
+    for rd in run_dirs:
+        (rd / "validation.json").write_text(json.dumps(result, indent=2))
+    for name, c in result["candidates"].items():
+        p = c["pooled"]
+        vs = c.get("vs_baseline", {}).get("pooled")
+        typer.echo(
+            f"{name}: {p['successes']}/{p['episodes']} ({p['success_rate']:.0%}, 95% CI "
+            f"{p['ci95'][0]:.0%}-{p['ci95'][1]:.0%})"
+            + (f", McNemar p vs baseline {vs['mcnemar_p']:.3g}" if vs else ""),
+            err=True,
+        )
+    if promote:
+        name = list(candidates)[1]
+        c = result["candidates"][name]
+        if not c["at_least_as_good"] and not force:
+            fail(
+                f"{name} validates worse than the baseline ({c['pooled']['successes']} vs "
+                f"{result['candidates']['baseline']['pooled']['successes']} successes): not "
+                "promoted (--force to ship it anyway)"
+            )
+        st = states[name]
+        if st.get("untrained"):
+            fail(f"{name} was trained with --untrained; it is never registered")
+        from training.phase1_ppo import _read_rows
+
+        rows = _read_rows(Path(st["episodes_csv"]))
+        meta = {
+            "command": st.get("command", ""),
+            "promote_command": _command_line(),
+            "seed": st["config"]["seed"],
+            "method": _method(st),
+            "init": st["config"]["init"],
+            "lidar_preset": st["config"]["lidar_preset"],
+            "episodes": int(st["episodes_done"]),
+            "steps": sum(int(r["steps"]) for r in rows),
+            "updates": int(st["updates"]),
+            "wall_s": round(float(st["wall_s"]), 1),
+            "warm_start_sha256": st.get("init_sha256", {}),
+            "ppo": {
+                k: st["config"][k] for k in ("learning_rate", "gamma", "gae_lambda", "n_epochs")
+            }
+            | {k: st["config"][k] for k in ("batch_size", "clip_range", "target_kl")},
+            "validation": {
+                "pooled": c["pooled"],
+                "per_strategy": {
+                    s: {k: r[k] for k in ("episodes", "successes", "success_rate", "ci95")}
+                    for s, r in c["strategies"].items()
+                },
+                "baseline_pooled": result["candidates"]["baseline"]["pooled"],
+                "vs_baseline": c["vs_baseline"],
+                "seeds": result["seeds"],
+            },
+        }
+        result["registered"] = {
+            pi: _register(settings, pi, Path(candidates[name][pi]), meta) for pi in ("pi1", "pi2")
+        }
+        typer.echo(f"promoted {name}: {result['registered']}", err=True)
+    write_json(result, json_path)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import signal
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, TextIO
 
 import typer
 
@@ -60,6 +62,14 @@ def ugv(
     seed_offset: int = typer.Option(0, "--seed-offset", min=0, help="front: first seed + this"),
     seed_step: int = typer.Option(1, "--seed-step", min=1, help="front: seed increment"),
     json_path: str | None = typer.Option(None, "--json", help="write client stats here on exit"),
+    slot_timings: Annotated[
+        Path | None,
+        typer.Option(
+            "--slot-timings",
+            help="append one JSON line per driven slot (stage times and clock stamps; "
+            "`ugvedge bench slot` reads them)",
+        ),
+    ] = None,
     tls_ca: str | None = typer.Option(
         None, "--tls-ca", help="CA to verify the proxy/edge with: TLS (service.tls_ca_file)"
     ),
@@ -99,16 +109,35 @@ def ugv(
 
         start = (s.seeds.evaluation[0] if seed_start is None else seed_start) + seed_offset
         plan = EpisodePlan(seed_start=start, seed_step=seed_step, episodes=episodes or 0)
+    timings = None
+    if slot_timings is not None:
+        try:
+            slot_timings.parent.mkdir(parents=True, exist_ok=True)
+            timings = slot_timings.open("a", buffering=1)  # line-buffered: whole lines on a kill
+        except OSError as exc:
+            fail(f"--slot-timings {slot_timings}: {exc}")
     try:
-        stats = asyncio.run(_run(s, role, pid, world_target, edge_target, stack, plan))
+        stats = asyncio.run(_run(s, role, pid, world_target, edge_target, stack, plan, timings))
     except ValueError as exc:  # codec mismatch, refused Join/report: configuration, not a link
         fail(str(exc))
+    finally:
+        if timings is not None:
+            timings.close()
     from ugv_client.client import stats_dict
 
     write_json(stats_dict(stats) if stats else {}, json_path)
 
 
-async def _run(s, role, pair_id, world_target, edge_target, stack, plan):
+def _jsonl_writer(out: TextIO) -> Callable[[dict[str, Any]], None]:
+    """The UGV client's slot hook for --slot-timings: one JSON object per line."""
+
+    def write(record: dict[str, Any]) -> None:
+        out.write(json.dumps(record) + "\n")
+
+    return write
+
+
+async def _run(s, role, pair_id, world_target, edge_target, stack, plan, timings=None):
     from simulator.client import WorldClient
     from ugv_client.client import UgvClient
     from ugv_client.link import EdgeLink
@@ -118,7 +147,8 @@ async def _run(s, role, pair_id, world_target, edge_target, stack, plan):
     world = WorldClient(world_target, max_message_bytes=s.service.max_message_bytes)
     robot = SimRobot(role, world, s.sim, scan_source=s.service.ugv_scan_source)
     link = EdgeLink(edge_target, s, role=role, pair_id=pair_id, stack=stack)
-    client = UgvClient(s, robot=robot, stack=stack, link=link, plan=plan)
+    hook = _jsonl_writer(timings) if timings is not None else None
+    client = UgvClient(s, robot=robot, stack=stack, link=link, plan=plan, slot_hook=hook)
     log.info(
         "ugv %s/%s: world %s, edge via %s, scans over %s, encoder %s",
         pair_id,

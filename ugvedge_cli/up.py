@@ -315,8 +315,8 @@ def _proxy_bits(s) -> dict[str, dict[str, float | None]]:
             role = smp.labels.get("role")
             if smp.name == "ugvedge_proxy_frames_forwarded_total" and role:
                 frames[role] = smp.value
-            elif smp.name == "ugvedge_proxy_bits_total" and role:
-                bits[role] = smp.value
+            elif smp.name == "ugvedge_proxy_forwarded_bytes_total" and role:
+                bits[role] = 8 * smp.value  # the proxy counts bytes (Prometheus' base unit)
     return {
         r: {"frames": frames[r], "bits": bits.get(r, 0.0),
             "bits_per_slot": bits.get(r, 0.0) / frames[r] if frames[r] else None}

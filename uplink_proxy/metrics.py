@@ -45,10 +45,12 @@ class ProxyMetrics:
             ["role", "reason"],
             registry=r,
         )
-        self.bits = Counter(
-            "ugvedge_proxy_bits",
-            "Serialized bits (stamp excluded) of the forwarded uplink frames",
+        # bytes, Prometheus' base unit of data (promtool check metrics); N_b = 8 x this
+        self.frame_bytes = Counter(
+            "ugvedge_proxy_forwarded_bytes",
+            "Serialized size in bytes (stamp excluded) of the forwarded uplink frames",
             ["role"],
+            unit="bytes",
             registry=r,
         )
         self.hold_seconds = Histogram(
@@ -82,7 +84,7 @@ class ProxyMetrics:
 
     def forwarded(self, adm: Admission, hold_s: float, waited: bool) -> None:
         self.frames_forwarded.labels(adm.role).inc()
-        self.bits.labels(adm.role).inc(adm.bits)
+        self.frame_bytes.labels(adm.role).inc(adm.bits / 8)  # N_b is whole bytes x 8
         self.hold_seconds.observe(hold_s)
         self.hold_error_seconds.observe(hold_s - adm.t_up_s)
         if waited:

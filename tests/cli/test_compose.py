@@ -1,4 +1,5 @@
-"""docker/compose.yaml is a valid compose file and runs exactly the commands `ugvedge up` runs."""
+"""docker/compose.yaml is a valid compose file and runs exactly the commands `ugvedge up` runs;
+its `fleet` profile runs two edge replicas on one PostgreSQL store with the same commands."""
 
 from __future__ import annotations
 
@@ -18,13 +19,21 @@ COMPOSE = ROOT / "docker" / "compose.yaml"
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
 
 
+FLEET_URL = "postgresql://ugvedge@postgres:5432/ugvedge"
+
+
 @pytest.fixture(scope="module")
 def compose() -> dict:
     return yaml.safe_load(COMPOSE.read_text())
 
 
+def default_services(compose: dict) -> dict:
+    """The services `docker compose up` runs without a profile."""
+    return {n: s for n, s in compose["services"].items() if "profiles" not in s}
+
+
 def test_services_run_the_commands_of_ugvedge_up(compose: dict) -> None:
-    services = compose["services"]
+    services = default_services(compose)
     assert set(services) == set(SERVICES)
     expected = service_commands(StackOptions())
     assert set(expected) == set(SERVICES)
@@ -34,7 +43,7 @@ def test_services_run_the_commands_of_ugvedge_up(compose: dict) -> None:
 
 
 def test_healthchecks_and_start_order(compose: dict) -> None:
-    services = compose["services"]
+    services = default_services(compose)
     for name in HEALTH_CHECKED:
         hc = services[name]["healthcheck"]
         assert hc["test"] == ["CMD", "ugvedge", "health", name]
@@ -51,7 +60,11 @@ def test_environment_is_valid_ugvedge_configuration(
     compose: dict, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     for name, svc in compose["services"].items():
-        env = svc.get("environment", {})
+        if svc.get("image") != "ugvedge:latest":
+            continue  # postgres (fleet profile)
+        env = dict(svc.get("environment", {}))
+        if svc["command"] == ["edge"] and "UGVEDGE_PATHS__DB_URL" in env:
+            assert env.pop("PGPASSWORD")  # libpq's own variable: the store's password
         assert env and all(k.startswith("UGVEDGE_") for k in env), name
         for k in list(os.environ):
             if k.startswith("UGVEDGE_"):
@@ -59,6 +72,8 @@ def test_environment_is_valid_ugvedge_configuration(
         for k, v in env.items():
             monkeypatch.setenv(k, str(v))
         s = Settings()  # raises on a key the settings model does not have
+        if "profiles" in svc:
+            continue  # the fleet's own hosts: test_fleet_profile_two_edges_share_postgresql
         if name.startswith("ugv-"):
             assert (s.service.world_host, s.service.proxy_host) == ("world", "proxy")
         if name == "proxy":
@@ -76,10 +91,52 @@ def test_dockerfile_one_image_cpu_torch_first_non_root() -> None:
     assert 'ENTRYPOINT ["ugvedge"]' in lines
 
 
+def test_fleet_profile_two_edges_share_postgresql(compose: dict) -> None:
+    services = compose["services"]
+    fleet = {n: s for n, s in services.items() if s.get("profiles") == ["fleet"]}
+    assert set(fleet) == {
+        "postgres", "edge-a", "edge-b", "proxy-a", "proxy-b", "world-a", "world-b",
+        "ugv-front-a", "ugv-rear-a", "ugv-front-b", "ugv-rear-b",
+    }  # fmt: skip
+    assert set(fleet) | set(default_services(compose)) == set(services)
+    pg = fleet["postgres"]
+    assert pg["image"].startswith("postgres:") and "ports" not in pg  # not published
+    assert pg["healthcheck"]["test"][:2] == ["CMD", "pg_isready"]
+    published = set()
+    for e in ("edge-a", "edge-b"):
+        edge = fleet[e]
+        assert edge["command"] == ["edge"] and edge["entrypoint"] == ["ugvedge"]
+        env = edge["environment"]
+        assert env["UGVEDGE_PATHS__DB_URL"] == FLEET_URL
+        assert env["PGPASSWORD"] == pg["environment"]["POSTGRES_PASSWORD"]
+        assert edge["depends_on"] == {"postgres": {"condition": "service_healthy"}}
+        assert edge["healthcheck"]["test"] == ["CMD", "ugvedge", "health", "edge"]
+        published |= set(edge["ports"])
+    assert published == {"8001:8000", "8002:8000"}
+    # each pair reaches its own edge through its own proxy, with `ugvedge up --pairs 2`'s
+    # commands (seeds split between the pairs), each world in its own container (index 0)
+    up = service_commands(StackOptions(pairs=2, episodes=10))
+    for x, i in (("a", 0), ("b", 1)):
+        assert fleet[f"proxy-{x}"]["environment"]["UGVEDGE_SERVICE__EDGE_HOST"] == f"edge-{x}"
+        assert fleet[f"proxy-{x}"]["command"] == up["proxy"]
+        assert fleet[f"world-{x}"]["command"] == ["world", "--pair", "0", "--no-shm"]
+        for role in ("front", "rear"):
+            ugv = fleet[f"ugv-{role}-{x}"]
+            cmd = up[f"ugv-{role}" + ("" if i == 0 else f"-{i}")]
+            cmd[cmd.index("--pair") + 1] = "0"
+            assert ugv["command"] == [*cmd, "--pair-id", f"fleet-{x}"]
+            assert ugv["environment"] == {
+                "UGVEDGE_SERVICE__WORLD_HOST": f"world-{x}",
+                "UGVEDGE_SERVICE__PROXY_HOST": f"proxy-{x}",
+            }
+            assert ugv["ipc"] == f"service:world-{x}"
+
+
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
-def test_docker_compose_config_accepts_the_file() -> None:
+@pytest.mark.parametrize("profile", [[], ["--profile", "fleet"]], ids=["default", "fleet"])
+def test_docker_compose_config_accepts_the_file(profile: list[str]) -> None:
     r = subprocess.run(
-        ["docker-compose", "-f", str(COMPOSE), "config", "-q"],
+        ["docker-compose", "-f", str(COMPOSE), *profile, "config", "-q"],
         capture_output=True,
         text=True,
         timeout=60,

@@ -261,7 +261,7 @@ def test_a_retried_report_is_stored_once_whichever_replica_gets_it(location: Loc
 
 
 def test_a_pairs_view_belongs_to_the_replica_that_saw_it_last(location: Location) -> None:
-    async def run() -> list[tuple[str, str, float | None]]:
+    async def run() -> list[tuple[str, str, float | None, str]]:
         a = EdgeStore(location(), replica="a")
         b = EdgeStore(location(), replica="b")
         a.start()
@@ -306,7 +306,9 @@ def test_writer_reconnects_after_the_server_drops_it(pg_url: str) -> None:
                     "SELECT pid FROM pg_stat_activity WHERE datname = current_database() "
                     "AND application_name = 'ugvedge-edge'"
                 )
-                (pid,) = admin.execute(sql).fetchone()
+                row = admin.execute(sql).fetchone()
+                assert row is not None  # the writer's connection
+                (pid,) = row
                 admin.execute("SELECT pg_terminate_backend(%s)", (pid,))
                 deadline = time.monotonic() + 10
                 while admin.execute(sql).fetchone() is not None and time.monotonic() < deadline:

@@ -43,12 +43,13 @@ def agreement() -> el.Agreement:
         return el.agreement_on_world(world, SEEDS, SLOTS)
 
 
-def _kw(sim: SimSettings) -> dict[str, float]:
-    return {
-        "vfov_deg": sim.lidar_vfov_deg,
-        "min_range_m": sim.lidar_min_range_m,
-        "max_range_m": sim.lidar_max_range_m,
-    }
+def _lidars(cid: int, sim: SimSettings, preset: str | None = None) -> tuple[Lidar, el.EmbreeLidar]:
+    """PyBullet's and Embree's caster (no state key: every Embree cast rebuilds its scene)."""
+    vfov, lo, hi = sim.lidar_vfov_deg, sim.lidar_min_range_m, sim.lidar_max_range_m
+    return (
+        Lidar(cid, sim.preset(preset), vfov_deg=vfov, min_range_m=lo, max_range_m=hi),
+        el.EmbreeLidar(cid, sim.preset(preset), vfov_deg=vfov, min_range_m=lo, max_range_m=hi),
+    )
 
 
 # ----------------------------------------------------------------------------- the check
@@ -75,9 +76,8 @@ def test_embree_equals_the_exact_intersection_on_every_kind_of_hit() -> None:
     walls and shelves, the other UGV, the box, own body)."""
     sim = SimSettings(lidar_preset="tiny")
     with WarehouseWorld(sim) as world:
-        for _ in el.drive_and_record(world, [SEEDS[0]], [20]):
-            pass
-        lidar = el.EmbreeLidar(world.client_id, sim.preset(), **_kw(sim))
+        next(iter(el.drive_and_record(world, [SEEDS[0]], [20])))  # the state before slot 20
+        _, lidar = _lidars(world.client_id, sim)
         lidar.sync()
         rng = np.random.default_rng(0)
         for role in ROLES:
@@ -165,8 +165,7 @@ def test_own_body_first_hit_gives_no_point_and_is_not_recast(cid: int) -> None:
     box = p.createCollisionShape(p.GEOM_BOX, halfExtents=(0.1, 2.0, 2.0), physicsClientId=cid)
     near = p.createMultiBody(1.0, box, basePosition=(2.0, 0, 1.0), physicsClientId=cid)
     p.createMultiBody(0.0, box, basePosition=(5.0, 0, 1.0), physicsClientId=cid)
-    ref = Lidar(cid, sim.preset("tiny"), **_kw(sim))
-    emb = el.EmbreeLidar(cid, sim.preset("tiny"), **_kw(sim))
+    ref, emb = _lidars(cid, sim, "tiny")
     origin, quat = (0.0, 0.0, 1.0), (0, 0, 0, 1)
     r_ref, v_ref = ref.cast(origin, quat, [near])
     r_emb, v_emb = emb.cast(origin, quat, [near])
@@ -174,7 +173,7 @@ def test_own_body_first_hit_gives_no_point_and_is_not_recast(cid: int) -> None:
     np.testing.assert_allclose(r_emb[v_emb], r_ref[v_ref], atol=1e-3)
     ahead = np.abs(np.arctan2(ref.directions[:, 1], ref.directions[:, 0])) < math.radians(30)
     assert ahead.any() and not v_emb[ahead].any()  # the far wall behind `near` is not seen
-    # excluding the static wall asks the static pass for body ids: same answer as PyBullet
+    # excluding the static wall instead: the rays ahead hit `near`, as in PyBullet
     r_ref2, v_ref2 = ref.cast(origin, quat, [near + 1])
     r_emb2, v_emb2 = emb.cast(origin, quat, [near + 1])
     np.testing.assert_array_equal(v_ref2, v_emb2)
@@ -186,7 +185,7 @@ def test_cast_many_equals_cast_per_sensor() -> None:
     sim = SimSettings(lidar_preset="tiny")
     with WarehouseWorld(sim) as world:
         world.reset(SEEDS[1])
-        emb = el.EmbreeLidar(world.client_id, sim.preset(), **_kw(sim))
+        _, emb = _lidars(world.client_id, sim)
         sensors = [(*world.lidar_pose(r), [world.robot_body(r)]) for r in ROLES]
         together = emb.cast_many(sensors)
         for (ranges, valid), sensor in zip(together, sensors, strict=True):
@@ -208,20 +207,24 @@ def test_world_uses_the_backend_and_reposes_once_per_step() -> None:
                 pts = world.scan(role)
                 ref = ref_world.scan(role)
                 assert abs(len(pts) - len(ref)) <= max(2, len(ref) // 500)
-            assert isinstance(world._lidar, el.EmbreeLidar)
-            assert world._lidar.reposes == slot + 1  # both roles share one rebuild / re-pose
+            lidar = world._lidar
+            assert isinstance(lidar, el.EmbreeLidar)
+            assert lidar.reposes == slot + 1  # both roles share one rebuild / re-pose
             for w in (world, ref_world):
                 w.step_slot()
         world.reset(SEEDS[1])
         world.scan("front")
-        assert world._lidar.reposes == 4  # a reset rebuilds
-        # the cached scene equals a scene built from scratch for this state
-        fresh = el.EmbreeLidar(world.client_id, sim.preset(), **_kw(sim))
+        lidar = world._lidar
+        assert isinstance(lidar, el.EmbreeLidar)
+        assert lidar.reposes == 4  # a reset rebuilds
+        world.step_slot()
+        world.scan("front")  # a re-posed scene ...
+        assert lidar.reposes == 5
+        _, fresh = _lidars(world.client_id, sim)  # ... equals one built from scratch
         pos, quat = world.lidar_pose("rear")
         excl = [world.robot_body("rear")]
-        np.testing.assert_array_equal(
-            world._lidar.cast(pos, quat, excl)[1], fresh.cast(pos, quat, excl)[1]
-        )
+        for a, b in zip(lidar.cast(pos, quat, excl), fresh.cast(pos, quat, excl), strict=True):
+            np.testing.assert_array_equal(a, b)
     assert type(ref_world._lidar) is Lidar
 
 

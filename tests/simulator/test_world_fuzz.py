@@ -168,9 +168,8 @@ FINE = st.floats(-1.5, 1.5)  # within the hardware limits (2 m/s, 2 rad/s)
 HOSTILE = st.sampled_from([-0.0, 2.0, 2.0001, -50.0, 1e300, math.nan, math.inf, -math.inf])
 VALUE = st.one_of(FINE, FINE, FINE, HOSTILE)
 GOOD_ROLE = st.sampled_from([common_pb2.ROLE_FRONT, common_pb2.ROLE_REAR])
-ROLE = st.one_of(
-    GOOD_ROLE, GOOD_ROLE, GOOD_ROLE, st.sampled_from([common_pb2.ROLE_UNSPECIFIED, 3, 2**31 - 1, -1])
-)
+BAD_ROLE = st.sampled_from([common_pb2.ROLE_UNSPECIFIED, 3, 2**31 - 1, -1])
+ROLE = st.one_of(GOOD_ROLE, GOOD_ROLE, GOOD_ROLE, BAD_ROLE)
 UINT64 = st.integers(0, 2**64 - 1)
 
 
@@ -316,7 +315,7 @@ def test_world_fuzz(world: WorldThread, caplog: pytest.LogCaptureFixture) -> Non
     caplog.set_level(logging.WARNING)
     h = Harness(world.target, _settings())
     h.sync()
-    methods = ["Drive"] * 8 + ["Scan"] * 3 + ["Status"] * 3 + ["Reset"] * 2
+    methods = ["Drive"] * 8 + ["Scan"] * 3 + ["Status"] * 5 + ["Reset"] * 2
 
     @settings(max_examples=300, deadline=None, database=None, derandomize=True,
               suppress_health_check=list(HealthCheck))  # fmt: skip

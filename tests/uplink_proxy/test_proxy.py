@@ -285,7 +285,7 @@ def test_loss_drops_exactly_the_channels_lost_frames() -> None:
             assert m.value("ugvedge_proxy_frames_forwarded_total", {"role": "rear"}) == len(
                 expected
             )
-            assert m.value("ugvedge_proxy_bits_total", {"role": "rear"}) == sent_bits
+            assert m.value("ugvedge_proxy_forwarded_bytes_total", {"role": "rear"}) == sent_bits / 8
             assert m.value("ugvedge_proxy_hold_seconds_count") == len(expected)
             url = f"http://127.0.0.1:{st.proxy.metrics_port}/metrics"
             text = await asyncio.to_thread(lambda: urllib.request.urlopen(url, timeout=5).read())

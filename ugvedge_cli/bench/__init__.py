@@ -10,4 +10,4 @@ app = typer.Typer(
 )
 
 # Each benchmark module registers its command on `app` when imported.
-from ugvedge_cli.bench import bits, codec, edge, encode, proxy, sim  # noqa: E402,F401
+from ugvedge_cli.bench import bits, codec, edge, encode, proxy, sim, slot  # noqa: E402,F401

@@ -1,0 +1,13 @@
+# Edge replicas sharing an in-cluster PostgreSQL store, and several simulated pairs.
+# Create the Secrets first (docs/SCALING.md), then: kubectl apply -k deploy/k8s/overlays/fleet
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+resources:
+  - ../../base
+  - ../../postgres
+  - store.yaml
+replicas:
+  - {name: edge, count: 2}
+  - {name: sim-pair, count: 4}
+patches:
+  - path: edge-waits-for-store.yaml
