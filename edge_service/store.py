@@ -167,6 +167,7 @@ class EdgeStore:
         self._requests: queue.Queue[tuple[Any, ...]] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._closed = False
+        self._flush_failing = False  # writer thread only
         try:
             conn = self.backend.connect()
         except Exception as exc:  # sqlite3 / psycopg errors: one kind for the caller
@@ -362,8 +363,16 @@ class EdgeStore:
     def _safe(self, use: Callable[[Callable[[Any], Any]], Any], fn: Any) -> None:
         try:
             use(fn)
-        except Exception:
-            log.exception("store flush failed; will retry with the next flush")
+        except Exception as exc:
+            if self._flush_failing:  # one traceback per outage, not one per flush interval
+                log.debug("store flush failed again: %s", exc)
+            else:
+                log.exception("store flush failed; will retry with every flush")
+            self._flush_failing = True
+        else:
+            if self._flush_failing:
+                log.warning("store flush succeeded again; the held-back counts are written")
+            self._flush_failing = False
 
     @contextlib.contextmanager
     def _transaction(self, conn: Any) -> Iterator[None]:

@@ -526,8 +526,11 @@ def dataset_fingerprint(settings: Settings) -> str:
         "free_cap_m",
         "sectors",
     )
+    sim_keys = {k: sim[k] for k in _DATA_SIM_KEYS if k in sim}
+    if sim.get("lidar_backend", "pybullet") != "pybullet":  # the reference caster hashes as before
+        sim_keys["lidar_backend"] = sim["lidar_backend"]
     blob = {
-        "sim": {k: sim[k] for k in _DATA_SIM_KEYS if k in sim},
+        "sim": sim_keys,
         "pretrain": {k: getattr(pt, k) for k in keys},
         "encoder_preprocess": {
             k: getattr(settings.encoder, k)

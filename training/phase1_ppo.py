@@ -18,7 +18,9 @@ each model's own ``RolloutBuffer`` with its own reward and value, computes each 
 (``compute_returns_and_advantage``) and calls each one's unchanged ``PPO.train``. Rollouts are
 whole episodes (``episodes_per_update``; 1 = Algorithm 1's "if episode ends: train"), so every
 buffer ends on a terminal slot and a checkpoint never cuts an episode. A timeout is terminal (no
-bootstrap): it carries the -10 failure term, the slot limit is the task's deadline.
+bootstrap): it carries the -10 failure term, the slot limit is the task's deadline. A slot the
+edge never answers (both frames lost: the UGVs fail safe, ``ugvedge.slot_rules``) stays in the
+buffers like any other: its sampled actions had no effect, which costs variance, not bias.
 
 Warm start (``init = "dagger"``): both PPO models start from the registered pi1/pi2 (the DAgger
 students, training/phase1.py), whose value heads were never trained. So the first
@@ -34,12 +36,13 @@ How the BC term enters (and why this way): as an extra gradient pass on the same
 after every PPO epoch (``ppo_update``): SB3's ``PPO.train`` runs unchanged with ``n_epochs = 1``
 once per epoch, then one pass of minibatch steps on ``bc_weight * MSE(policy mean, label)``,
 gradient-clipped like PPO's. This reuses SB3's loss, clipping, value loss and logging as they are
-instead of copying ``train`` to add one term; alternating the two objectives per epoch is the
-usual form of an auxiliary imitation loss. Because the two steps share Adam's moment estimates,
-the weight does scale the BC step against PPO's (a tiny weight gives a tiny step) and the term
-vanishes at weight 0 (the pass is skipped). Early stopping on KL (``target_kl``) is checked on
-the whole rollout after each epoch (SB3's own per-minibatch check is switched off for these
-calls, since it cannot stop the outer loop), so the BC step's movement counts toward it too.
+instead of copying ``train`` to add one term (alternating passes of PPO and of an auxiliary loss
+on one optimizer is also how Phasic Policy Gradient, Cobbe et al. 2021, adds its). Because the
+two steps share Adam's moment estimates, the weight does scale the BC step against PPO's (a tiny
+weight gives a tiny step) and the term vanishes at weight 0 (the pass is skipped). Early stopping
+on KL (``target_kl``) is checked on the whole rollout after each epoch (SB3's own per-minibatch
+check is switched off for these calls, since it cannot stop the outer loop), so the BC step's
+movement counts toward it too.
 
 From scratch (``init = "scratch"``): fresh policies (``net_arch``, initial std
 ``scratch_action_std``), no critic warm-up, no BC, the same episode budget and seeds: the
@@ -50,9 +53,10 @@ saves the policy and its Adam state), the torch / numpy / python RNG states, the
 (``state.json``) under ``checkpoints/epNNNNNN/``, made current by an atomic
 ``checkpoints/latest.json``. Episode i's layout and k are a pure function of (seed, i)
 (``episode_plan``), so rerunning the same command resumes with the same next episode; CSV rows
-past the checkpoint (a killed run's lost episodes) are dropped and rerun. Outputs: episodes.csv
-(per episode: r1 and r2 sums and per step, success, reason, k, stage, BC weight, the students'
-MSE to the expert's labels), tb/pi1, tb/pi2 (SB3 loggers), final/pi{1,2}.zip, summary.json.
+past the checkpoint (a killed run's lost episodes) are dropped and rerun; a run killed before its
+first checkpoint starts over (its ``run.json`` marks the dir as this run's). Outputs: episodes.csv
+(per episode: r1 and r2 sums and per step, success, reason, k, stage, BC weight, the sampled
+actions' MSE to the expert's labels), tb/pi1, tb/pi2 (SB3 loggers), final/pi{1,2}.zip, summary.json.
 Nothing here writes models/: shipping is ``ugvedge train phase1-ppo-validate --promote``.
 """
 
@@ -85,6 +89,7 @@ ROLE_OF = {"pi1": "front", "pi2": "rear"}
 RESUMABLE_FIELDS = frozenset(
     {"episodes", "checkpoint_every", "val_episodes", "val_strategies", "val_workers"}
 )
+RUN_FILE = "run.json"
 EPISODE_FIELDS = [
     "phase",
     "init",
@@ -285,6 +290,8 @@ def make_agent(
 def init_agents(cfg: Phase1PpoSettings, init_paths: dict[str, str] | None) -> dict[str, Any]:
     """pi1, pi2 as PPO models: the warm start's weights (``init_paths``, the DAgger students)
     in a model with this run's hyperparameters, or fresh ones (``init = "scratch"``)."""
+    import torch
+
     from edge_service.policies import load_ppo
 
     models: dict[str, Any] = {}
@@ -299,9 +306,11 @@ def init_agents(cfg: Phase1PpoSettings, init_paths: dict[str, str] | None) -> di
         src = load_ppo(pi, init_paths[pi])  # refuses a model of the wrong spaces
         arch = tuple(src.policy_kwargs.get("net_arch", cfg.net_arch))
         model = make_agent(pi, cfg, seed, arch, 0.0)
-        model.policy.load_state_dict(
-            src.policy.state_dict()
-        )  # actor, log_std and (untrained) critic
+        # the whole policy: actor, log_std and the (never trained) critic
+        model.policy.load_state_dict(src.policy.state_dict())
+        if cfg.warm_action_std is not None:
+            with torch.no_grad():
+                model.policy.log_std.fill_(math.log(cfg.warm_action_std))
         models[pi] = model
     return models
 
@@ -620,17 +629,21 @@ def train_phase1_ppo(
     csv_path = run_dir / "episodes.csv"
     fp = run_fingerprint(settings, untrained)
     ckpt = latest_checkpoint(run_dir)
-    if ckpt is None and run_dir.exists() and any(run_dir.iterdir()):
-        raise RuntimeError(f"{run_dir} is not empty and holds no checkpoint: pick --run-dir")
+    marker = run_dir / RUN_FILE  # written at a run's start: the dir is a phase-1 PPO run's
+    if ckpt is None and run_dir.exists() and any(run_dir.iterdir()) and not marker.exists():
+        raise RuntimeError(f"{run_dir} is not empty and is no phase1-ppo run: pick --run-dir")
+    saved_fp = None
     if ckpt is not None:
         saved_fp = json.loads((ckpt / "state.json").read_text())["fingerprint"]
-        if saved_fp != fp:
-            what = [k for k in fp if saved_fp.get(k) != fp[k]]
-            raise RuntimeError(
-                f"{run_dir} was trained under other {' and '.join(what)} (training settings, "
-                "simulator, channel, rewards, or encoder/codec artifacts); resume it with those, "
-                "or pick another --run-dir"
-            )
+    elif marker.exists():  # killed before its first checkpoint: it starts over
+        saved_fp = json.loads(marker.read_text())["fingerprint"]
+    if saved_fp is not None and saved_fp != fp:
+        what = [k for k in fp if saved_fp.get(k) != fp[k]]
+        raise RuntimeError(
+            f"{run_dir} was trained under other {' and '.join(what)} (training settings, "
+            "simulator, channel, rewards, or encoder/codec artifacts); resume it with those, "
+            "or pick another --run-dir"
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     pair = _make_pair(settings, untrained)
     try:
@@ -653,6 +666,7 @@ def train_phase1_ppo(
                 "untrained": untrained,
             }
             _write_rows(csv_path, [])
+            _write_json_atomic(marker, {"fingerprint": fp, "command": command})
         loggers = {}
         for pi, m in models.items():
             loggers[pi] = configure(str(run_dir / "tb" / pi), ["tensorboard"])

@@ -467,6 +467,12 @@ class Phase1PpoSettings(BaseModel):
         description="scratch: initial Gaussian std of the [0, 1] actions (SB3's default 1.0 "
         "would put most samples on the clip bounds); dagger keeps the students' 0.05",
     )
+    warm_action_std: float | None = Field(
+        None,
+        gt=0,
+        description="dagger: the actions' Gaussian std to start PPO from (exploration); None "
+        "keeps the students' own (DAgger sets 0.05)",
+    )
     critic_warmup_rollouts: int = Field(
         5,
         ge=0,

@@ -227,8 +227,8 @@ def test_stage_table_shares_and_percentiles() -> None:
     assert list(table) == ["b", "a"]  # the given order
     assert table["a"]["p50_ms"] == 20.0 and table["a"]["slots"] == 3
     assert table["b"]["slots"] == 2 and table["b"]["mean_ms"] == 20.0
-    assert table["a"]["share"] == pytest.approx(0.060 / 0.150)
-    assert table["b"]["share"] == pytest.approx(0.040 / 0.150)  # 0 in the slot without it
+    assert table["a"]["share"] == pytest.approx(0.060 / 0.150, abs=1e-4)  # rounded to 4
+    assert table["b"]["share"] == pytest.approx(0.040 / 0.150, abs=1e-4)  # 0 where absent
 
 
 def test_hist_quantile_interpolates_like_prometheus() -> None:

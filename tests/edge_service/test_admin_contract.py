@@ -40,44 +40,51 @@ def busy_edge(start_edge, connect, report_episode):
     return edge
 
 
-def _schemathesis(edge: Any, tmp_path: Path, max_examples: int, *headers: str) -> dict[str, Any]:
+def _schemathesis(
+    edge: Any, tmp_path: Path, label: str, max_examples: int, *options: str, operations: int = 8
+) -> dict[str, Any]:
     """Run ``schemathesis run`` on the edge's schema; its JSON report, checked to be a complete
-    run of every operation with no failure and no error."""
-    report = tmp_path / f"schemathesis-{len(headers)}.json"
+    run of ``operations`` operations with no failure and no error."""
+    report = tmp_path / f"schemathesis-{len(list(tmp_path.glob('*.json')))}.json"
     cmd = [
         str(SCHEMATHESIS), "run", f"{edge.admin_url}/openapi.json",
         "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful",
         "--max-examples", str(max_examples), "--seed", str(SEED), "--workers", "1",
         "--generation-database", "none", "--no-color",
-        "--report", "json", "--report-json-path", str(report),
+        "--report", "json", "--report-json-path", str(report), *options,
     ]  # fmt: skip
-    for h in headers:
-        cmd += ["--header", h]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     r = json.loads(report.read_text())
     assert r["complete"] and r["exit_code"] == 0, r
     assert r["failures"] == [] and r["errors"] == [], (r["failures"], r["errors"])
     ops = r["operations"]
-    assert ops["tested"] == ops["total"] == 8 and ops["errored"] == 0, ops
+    assert ops["tested"] == ops["selected"] == operations and ops["errored"] == 0, ops
+    assert ops["total"] == 8, ops
     # the schema has no examples to replay; the generated phases all ran and passed
     assert {k: v["status"] for k, v in r["phases"].items()} == {
         "examples": "skip", "coverage": "success", "fuzzing": "success", "stateful": "success",
     }  # fmt: skip
     cases = r["test_cases"]
     assert cases["with_failures"] == cases["unique_failures"] == cases["errored"] == 0, cases
-    print(f"schemathesis ({'token' if headers else 'no token'}): {cases['generated']} cases, "
-          f"0 failures, {r['running_time']:.1f} s")  # fmt: skip
+    print(f"schemathesis ({label}): {cases['generated']} cases, 0 failures, "
+          f"{r['running_time']:.1f} s")  # fmt: skip
     return r
 
 
 @pytest.mark.skipif(not SCHEMATHESIS.exists(), reason="schemathesis (the test extra) missing")
 def test_schemathesis_finds_nothing_with_and_without_the_token(busy_edge, tmp_path) -> None:
-    with_token = _schemathesis(busy_edge, tmp_path, 10, f"Authorization: Bearer {ADMIN_TOKEN}")
+    auth = f"Authorization: Bearer {ADMIN_TOKEN}"
+    with_token = _schemathesis(busy_edge, tmp_path, "token", 10, "--header", auth)
     assert with_token["test_cases"]["generated"] >= 150
-    # without the token: every PUT must be refused 401 (its ignored_auth check), reads still work
-    without = _schemathesis(busy_edge, tmp_path, 5)
-    assert without["test_cases"]["generated"] >= 100
+    # Without the token: the operations on one pair, the PUT that needs the token and the GET
+    # a stateful run follows it with (the other reads need no token and ignore the header, so
+    # the run above covers them; its ignored_auth check sends the PUT without credentials too).
+    # Every PUT must then be a documented 401.
+    without = _schemathesis(
+        busy_edge, tmp_path, "no token", 5, "--include-path-regex", "[{]pair_id[}]", operations=2
+    )
+    assert without["test_cases"]["generated"] >= 30
 
 
 # -- the strategy pattern against the parser --------------------------------------------------

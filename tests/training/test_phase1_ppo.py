@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +89,19 @@ def test_bc_weight_anneals_linearly_to_zero() -> None:
     assert [bc_weight_at(cfg, u) for u in range(6)] == [2.0, 1.5, 1.0, 0.5, 0.0, 0.0]
     scratch = cfg.model_copy(update={"init": "scratch"})
     assert bc_weight_at(scratch, 0) == 0.0
+
+
+def test_warm_start_copies_the_students_into_this_runs_ppo(students: dict[str, str]) -> None:
+    cfg = _settings(1, learning_rate=3e-5, warm_action_std=0.1).phase1_ppo
+    models = init_agents(cfg, students)
+    for pi in AGENTS:
+        src = _params(Path(students[pi]))
+        got = {n: p.detach() for n, p in models[pi].policy.named_parameters()}
+        assert all(torch.equal(src[n], got[n]) for n in src if n != "log_std")
+        assert torch.allclose(got["log_std"].exp(), torch.tensor(0.1))
+        assert models[pi].learning_rate == 3e-5 and models[pi].target_kl is None
+    with pytest.raises(ValueError, match="students"):
+        init_agents(cfg, None)
 
 
 def test_warm_start_runs_both_agents_critic_first_then_bc_annealed(
@@ -192,6 +206,15 @@ def test_from_scratch_runs_without_warm_start_or_bc(tmp_path: Path) -> None:
     p = _params(run / "final" / "pi1.zip")
     assert p["mlp_extractor.policy_net.0.weight"].shape == (32, 259)
     assert float(p["log_std"].exp().mean()) == pytest.approx(0.2, rel=0.2)
+    # killed before its first checkpoint: the same command starts the run over
+    shutil.rmtree(run / "checkpoints")
+    train_phase1_ppo(s, run, untrained=True, progress=False)
+    assert [r["reward1"] for r in _rows(run)] == [r["reward1"] for r in rows]
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "notes.txt").write_text("not a run")
+    with pytest.raises(RuntimeError, match="no phase1-ppo run"):
+        train_phase1_ppo(s, stray, untrained=True, progress=False)
 
 
 def test_observation_and_commands_are_the_edges(students: dict[str, str]) -> None:
