@@ -124,7 +124,7 @@ def make_figures(
             ax.set_xlabel("training episode")
             ax.set_ylabel("average reward per step")
             ax.legend(fontsize=7)
-            ax.set_title(f"{title}, PPO learning curves\n({'; '.join(hows)})", fontsize=8)
+            ax.set_title(f"{title}, PPO learning curves\n" + "\n".join(hows), fontsize=8)
             save(fig, name)
     dagger1 = [rows for rows in p1 if rows and "stage" not in rows[0]]
     old1 = [] if ppo1 else dagger1  # DAgger episodes only when no PPO run is given

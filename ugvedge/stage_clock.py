@@ -5,8 +5,9 @@ The pipeline's own code (``training.pair_loop.InProcessPair``, ``ugv_client.onbo
 Why marks in the pipeline rather than a timed copy of it in the benchmark: a copy drifts from
 the code it claims to measure (a stage reordered, batched or added there is not seen here); the
 marks time exactly the calls the pipeline makes, in its order. ``clock`` is None unless a
-benchmark sets one; a mark then costs one comparison and a shared no-op context manager (well
-under a microsecond, against a slot of tens of milliseconds), and nothing else changes.
+benchmark sets one; a mark then costs one comparison and a shared no-op context manager (about
+a microsecond, measured on this 2-core machine under load, against a slot of tens of
+milliseconds), and nothing else changes.
 """
 
 from __future__ import annotations

@@ -42,13 +42,13 @@ CAP_S = 0.3  # service.world_status_max_wait_s
 CLIENT_DEADLINE_S = 5.0  # every call's own deadline, far beyond the cap
 SLACK_S = 1.0  # scheduling on a shared 2-core machine
 ROLES = {common_pb2.ROLE_FRONT: "front", common_pb2.ROLE_REAR: "rear"}
-REQUEST = {
+REQUEST: dict[str, Any] = {
     "Reset": world_pb2.ResetRequest,
     "Scan": world_pb2.ScanRequest,
     "Drive": world_pb2.DriveRequest,
     "Status": world_pb2.StatusRequest,
 }
-REPLY = {
+REPLY: dict[str, Any] = {
     "Reset": world_pb2.WorldStatus,
     "Scan": world_pb2.ScanReply,
     "Drive": world_pb2.WorldStatus,
@@ -107,7 +107,7 @@ class Reference:
     done: bool = False
     pending: set[str] = field(default_factory=set)
 
-    def judge(self, method: str, req: Any) -> SC:
+    def judge(self, method: str, req: Any) -> grpc.StatusCode:
         """The status ``req`` must get (OK included); ``expected_wait_s`` says how long."""
         if method == "Reset":
             return SC.OK
@@ -125,7 +125,7 @@ class Reference:
         t = req.timeout_s
         return SC.OK if math.isfinite(t) and t >= 0 else SC.INVALID_ARGUMENT
 
-    def _slot_checks(self, role: int, slot: int, *, drive: bool) -> SC:
+    def _slot_checks(self, role: int, slot: int, *, drive: bool) -> grpc.StatusCode:
         if role not in ROLES:
             return SC.INVALID_ARGUMENT
         if self.episode == 0 or (drive and self.done) or slot < self.slot:

@@ -33,7 +33,7 @@ from uplink_proxy.sink import RecordingSink, start_sink
 
 SC = grpc.StatusCode
 BINDING = StreamBinding("fuzz-token", "pair-f", "rear", "lsa", "test-basis", "float32")
-UNARY = {
+UNARY: dict[str, tuple[Any, Any]] = {
     "Join": (edge_pb2.JoinRequest, edge_pb2.JoinReply),
     "ReportEpisode": (edge_pb2.EpisodeReport, edge_pb2.EpisodeAck),
 }

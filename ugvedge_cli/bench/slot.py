@@ -97,10 +97,10 @@ def stage_table(
 ) -> dict[str, dict[str, Any]]:
     """Per stage: p50/p99/mean in ms over the slots that ran it (``slots``), and its share.
 
-    Share = the stage's time over all measured slots / the slots' total wall time, i.e. its
-    mean cost per slot (0 in a slot that did not run it) over the mean slot: means add up,
-    percentiles do not."""
-    total_slot = float(np.sum(slot_s)) if len(slot_s) else 0.0
+    Share = the stage's mean cost per slot (0 in a slot that did not run it) over the mean
+    slot wall time: means add up, percentiles do not. ``slot_s`` may hold fewer values than
+    ``rows`` (a real-time slot a UGV skipped has no wall time)."""
+    mean_slot = float(np.mean(slot_s)) if len(slot_s) else 0.0
     names = [n for n in order if any(n in r for r in rows)]
     names += sorted({n for r in rows for n in r} - set(names))
     out: dict[str, dict[str, Any]] = {}
@@ -110,7 +110,7 @@ def stage_table(
             "p50_ms": _ms(float(np.percentile(v, 50))),
             "p99_ms": _ms(float(np.percentile(v, 99))),
             "mean_ms": _ms(float(v.mean())),
-            "share": round(float(v.sum()) / total_slot, 4) if total_slot > 0 else None,
+            "share": round(float(v.sum()) / len(rows) / mean_slot, 4) if mean_slot > 0 else None,
             "slots": int(v.size),
             "what": _info(name),
         }
@@ -675,7 +675,9 @@ def _run_distributed(
     from ugvedge_cli.stack import missing_artifacts, prepare_stand_in_models
     from ugvedge_cli.up import _flatten, _merge
 
-    run_dir = Path(s.paths.runs_dir) / "bench_slot" / time.strftime("%Y%m%d-%H%M%S")
+    run_dir = (
+        Path(s.paths.runs_dir) / "bench_slot" / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    )
     edge_port, proxy_port, world_port, admin_port, metrics_port = _free_ports(5)
     ports = {
         "edge_port": edge_port,
@@ -686,7 +688,7 @@ def _run_distributed(
     }
     extra: dict[str, Any] = {
         "service": {"host": "127.0.0.1", "proxy_host": "127.0.0.1", **ports},
-        "paths": {"db_path": str(run_dir / "edge.sqlite3")},
+        "paths": {"db_path": str(run_dir / "edge.sqlite3"), "models_dir": str(s.paths.models_dir)},
         "sim": {"lidar_preset": s.sim.lidar_preset, "max_slots": s.sim.max_slots},
     }
     s = s.model_copy(update={"service": s.service.model_copy(update=extra["service"])})
@@ -892,6 +894,8 @@ def bench_slot(
         fail(f"--controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     if mode == "inprocess" and realtime:
         fail("--realtime paces the served world: it needs --mode distributed")
+    if mode == "inprocess" and allow_stand_ins:
+        fail("--allow-stand-ins is for --mode distributed (in-process runs the shipped artifacts)")
     if mode == "distributed" and controller != "policies":
         fail("--mode distributed runs the edge's policies; --controller expert is in-process only")
     base = settings_from(
@@ -961,6 +965,8 @@ def bench_slot(
         settings_extra=settings_extra,
         load_start=load_start,
     )
+    if "episodes" in result["settings"]:  # in-process: each episode's seed, length, end
+        result["episodes"] = result["settings"].pop("episodes")
     if mode == "distributed":
         result["stages"] = _merge_stages(result["stages"], extra["edge_stages"])
         result["proxy"] = extra["proxy"]
