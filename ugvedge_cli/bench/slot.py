@@ -794,9 +794,9 @@ def draw_chart(results: Sequence[dict[str, Any]], labels: Sequence[str], path: P
         ax.scatter(
             p99, yy, marker="|", s=120, color="black", zorder=3, label="p99" if i == 0 else None
         )
-        for yv, v in zip(yy, p50, strict=True):
-            if v > 0:
-                ax.text(v, yv, f" {v:.1f}", va="center", fontsize=7)
+        for yv, v, top in zip(yy, p50, p99, strict=True):
+            if v > 0:  # the p50 value, right of the p99 tick so that neither hides the other
+                ax.text(max(v, top), yv, f"  {v:.1f}", va="center", fontsize=7)
     slot_s = results[0].get("settings", {}).get("slot_s", 0.1)
     ax.axvline(
         slot_s * 1e3,
