@@ -9,14 +9,15 @@
 # the design's shared-memory LiDAR needs, for a PyBullet that serves several clients.
 #
 # Profile `fleet` (`docker compose -f docker/compose.yaml --profile fleet up --build`) adds two
-# edge replicas sharing one PostgreSQL store (edge_service/store.py), each with its own proxy
-# and simulated pair, beside the default stack above (services without a profile always run).
-# The admin API of either fleet edge (:8001, :8002) answers for both pairs (docs/SCALING.md).
-# One proxy per edge: the proxy forwards to one edge, and both UGVs of a pair must reach the
-# same replica. The two pairs split 10 seeds as `ugvedge up --pairs 2 --episodes 10` does (each
-# world in its own container, so both use pair index 0 and are told apart by --pair-id). The
-# store's password is UGVEDGE_PG_PASSWORD (a local default otherwise); the
-# database is not published outside the compose network.
+# edge replicas sharing one PostgreSQL store (edge_service/store.py), one proxy routing pairs
+# over both (service.edge_targets: rendezvous hashing by pair over the healthy replicas, so
+# both UGVs of a pair reach the same one; uplink_proxy/router.py) and two simulated pairs
+# behind it, beside the default stack above (services without a profile always run). The
+# admin API of either fleet edge (:8001, :8002) answers for both pairs (docs/SCALING.md); stop
+# one edge and its pair moves to the other. The two pairs split 10 seeds as `ugvedge up --pairs
+# 2 --episodes 10` does (each world in its own container, so both use pair index 0 and are told
+# apart by --pair-id). The store's password is UGVEDGE_PG_PASSWORD (a local default otherwise);
+# the database is not published outside the compose network.
 
 x-ugvedge: &ugvedge
   image: ugvedge:latest
@@ -140,31 +141,21 @@ services:
     depends_on: *fleet-edge-deps
     healthcheck: *edge-health
 
-  proxy-a:
+  proxy-fleet:
     <<: *ugvedge
     profiles: [fleet]
     command: ["proxy"]
     environment:
       UGVEDGE_SERVICE__HOST: 0.0.0.0
-      UGVEDGE_SERVICE__EDGE_HOST: edge-a
+      UGVEDGE_SERVICE__EDGE_TARGETS: '["edge-a:50051", "edge-b:50051"]'
     depends_on:
       edge-a:
         condition: service_healthy
-    healthcheck: &proxy-health
-      <<: *health
-      test: ["CMD", "ugvedge", "health", "proxy"]
-
-  proxy-b:
-    <<: *ugvedge
-    profiles: [fleet]
-    command: ["proxy"]
-    environment:
-      UGVEDGE_SERVICE__HOST: 0.0.0.0
-      UGVEDGE_SERVICE__EDGE_HOST: edge-b
-    depends_on:
       edge-b:
         condition: service_healthy
-    healthcheck: *proxy-health
+    healthcheck:
+      <<: *health
+      test: ["CMD", "ugvedge", "health", "proxy"]
 
   world-a:
     <<: *ugvedge
@@ -193,11 +184,11 @@ services:
     ipc: service:world-a
     environment: &ugv-env-a
       UGVEDGE_SERVICE__WORLD_HOST: world-a
-      UGVEDGE_SERVICE__PROXY_HOST: proxy-a
+      UGVEDGE_SERVICE__PROXY_HOST: proxy-fleet
     depends_on: &ugv-deps-a
       world-a:
         condition: service_healthy
-      proxy-a:
+      proxy-fleet:
         condition: service_healthy
 
   ugv-rear-a:
@@ -216,11 +207,11 @@ services:
     ipc: service:world-b
     environment: &ugv-env-b
       UGVEDGE_SERVICE__WORLD_HOST: world-b
-      UGVEDGE_SERVICE__PROXY_HOST: proxy-b
+      UGVEDGE_SERVICE__PROXY_HOST: proxy-fleet
     depends_on: &ugv-deps-b
       world-b:
         condition: service_healthy
-      proxy-b:
+      proxy-fleet:
         condition: service_healthy
 
   ugv-rear-b:

@@ -30,6 +30,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field, create_model
 
+from edge_service.episode_schema import Episode  # derived from store.EpisodeRecord
 from edge_service.fleet import FleetPairs
 from edge_service.service import EdgeService
 from edge_service.sessions import PAIR_ID_RE
@@ -129,25 +130,6 @@ class PairView(BaseModel):
 
 class PairList(BaseModel):
     pairs: list[PairView]
-
-
-class Episode(BaseModel):
-    id: int
-    pair_id: str
-    seed: int
-    strategy: str
-    weights: dict[str, float]
-    policy_versions: dict[str, str]
-    outcome: str
-    reason: str
-    slots: int
-    edge_slots: int
-    mean_k_front: float | None
-    mean_k_rear: float | None
-    mean_t_up_s: float | None
-    sim_time_s: float
-    started_at: float
-    ended_at: float
 
 
 class EpisodeList(BaseModel):

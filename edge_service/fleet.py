@@ -20,6 +20,14 @@ that replica.
 Strategy switches: ``PUT /v1/pairs/{id}/strategy`` on any replica stores the spec; each replica
 adopts the specs that changed in the store at its next sync, so the replica serving the pair
 uses it from about one interval later, and a pair that moves keeps its strategy.
+
+Aborts of pairs that moved: when the proxy takes a replica that is still alive out of its
+healthy set (probes timing out, a partition), it ends that replica's streams and the pairs go
+on at another replica, where the world reports their episodes. The replica they left still
+sees its UGVs as lost and, ``edge.ugv_lost_abort_s`` later, would store the episode as
+aborted: counted twice. So before storing an abort the service asks ``served_elsewhere``: a
+fresh sync, then whether another replica, still publishing, received a newer frame of the pair
+than this one; if so the abort is not stored.
 """
 
 from __future__ import annotations
@@ -68,8 +76,10 @@ class FleetPairs:
         interval in the background."""
         await self.sync()
         self._task = asyncio.get_running_loop().create_task(self._run(), name="edge-fleet")
+        self.service.served_elsewhere = self.served_elsewhere
 
     async def stop(self) -> None:
+        self.service.served_elsewhere = None
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -104,6 +114,27 @@ class FleetPairs:
             if self._strategy_seen.get(pair_id) != updated_at:
                 self._strategy_seen[pair_id] = updated_at
                 self.service.adopt_strategy(pair_id, spec)
+
+    async def served_elsewhere(self, pair_id: str, last_seen: float | None) -> str | None:
+        """The replica that received a newer frame of ``pair_id`` than this one's last
+        (``last_seen``, wall clock) and is still publishing, read fresh from the store; None if
+        there is none, or if the store cannot be read (then the caller does what a lone replica
+        does)."""
+        try:
+            await self.sync()
+        except Exception as exc:  # the store is down: no fleet view to decide by
+            log.warning("fleet view not read for pair %s (store: %s)", pair_id, exc)
+            return None
+        now = time.time()
+        for row in self.snapshot.views if self.snapshot is not None else ():
+            if (
+                row.pair_id == pair_id
+                and row.replica != self.replica
+                and _seen(row.last_seen) > _seen(last_seen)
+                and now - row.updated_at <= self.stale_after_s
+            ):
+                return row.replica
+        return None
 
     # -- views ---------------------------------------------------------------------------------
     def views(self) -> list[dict[str, Any]]:

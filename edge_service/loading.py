@@ -3,17 +3,13 @@
 from __future__ import annotations
 
 from edge_service.policies import PolicySet
-from ugvedge.artifacts import ArtifactError, ArtifactStore
+from ugvedge.artifacts import ArtifactError, ArtifactStore, codec_artifact_name
 from ugvedge.codec import CodecError, LsaCodec, PrefixCodec, load_codec
 from ugvedge.config import ROLES, Settings
 
 
 class ModelLoadError(RuntimeError):
     """An artifact the edge needs is missing, tampered or of the wrong kind."""
-
-
-def codec_artifact_name(settings: Settings, role: str) -> str:
-    return settings.edge.codec_artifact.format(codec=settings.codec.codec, role=role)
 
 
 def load_codecs(settings: Settings, store: ArtifactStore) -> dict[str, LsaCodec | PrefixCodec]:

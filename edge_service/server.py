@@ -1,8 +1,8 @@
 """The edge process: grpc.aio server + admin API (uvicorn) on one asyncio loop.
 
 gRPC: EdgeOffload, the standard health service (``""`` and ``ugvedge.v1.EdgeOffload``) and
-server reflection; explicit message-size limits and keepalive from settings.service;
-SO_REUSEPORT off so a taken port fails loudly instead of being silently shared.
+server reflection; the server options of ``ugvedge.rpc_options`` (message-size limits and
+keepalive from settings.service, SO_REUSEPORT off so a taken port fails loudly).
 Graceful shutdown (SIGTERM/SIGINT or ``stop()``): health NOT_SERVING -> the service drains
 (pending slots answered, every UGV told to stop) -> ``server.stop(grace)`` -> admin API down ->
 store flushed and closed.
@@ -35,6 +35,7 @@ from edge_service.store import EdgeStore
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import Settings
 from ugvedge.lenient_rpc import add_edge_offload
+from ugvedge.rpc_options import server_options
 from ugvedge.tls import add_port
 from ugvedge.v1 import edge_pb2
 
@@ -62,21 +63,6 @@ def _bind_admin_socket(host: str, port: int) -> socket.socket:
     sock.listen(128)
     sock.setblocking(False)
     return sock
-
-
-def grpc_server_options(settings: Settings) -> list[tuple[str, int]]:
-    s = settings.service
-    keepalive_ms = int(s.keepalive_time_s * 1000)
-    return [
-        ("grpc.max_receive_message_length", s.max_message_bytes),
-        ("grpc.max_send_message_length", s.max_message_bytes),
-        ("grpc.keepalive_time_ms", keepalive_ms),
-        ("grpc.keepalive_timeout_ms", int(s.keepalive_timeout_s * 1000)),
-        ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.http2.min_ping_interval_without_data_ms", max(1000, keepalive_ms // 2)),
-        ("grpc.http2.max_pings_without_data", 0),
-        ("grpc.so_reuseport", 0),
-    ]
 
 
 class EdgeServer:
@@ -110,7 +96,7 @@ class EdgeServer:
         service, gRPC and the admin API; on any failure everything started is undone."""
         s = self.settings
         sock = _bind_admin_socket(s.service.host, s.service.admin_port)
-        server = grpc.aio.server(options=grpc_server_options(s))
+        server = grpc.aio.server(options=server_options(s))
         address = f"{s.service.host}:{s.service.edge_port}"
         try:
             self.grpc_port = add_port(server, address, s)

@@ -33,6 +33,7 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -131,6 +132,10 @@ class EdgeService:
         )
         self.channels: set[StreamChannel] = set()
         self._tasks: set[asyncio.Task[Any]] = set()
+        # where a pair is served now, when another replica on the shared store serves it
+        # (edge_service/fleet.py sets it): (pair id, this replica's last frame time) -> that
+        # replica's name, or None
+        self.served_elsewhere: Callable[[str, float | None], Awaitable[str | None]] | None = None
 
     # -- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -389,6 +394,22 @@ class EdgeService:
         reason = "_".join(lost_roles) + "_lost"
         p.aborting = True
         try:
+            if self.served_elsewhere is not None:
+                # A pair the proxy moved to another replica (this one left its healthy set
+                # while alive) goes on there, and the world reports the episode there: storing
+                # it as aborted here as well would count it twice.
+                elsewhere = await self.served_elsewhere(p.pair_id, p.last_seen)
+                if elsewhere is not None:
+                    self.pairs.end_episode(p)
+                    p.episode = type(p.episode)()
+                    log.warning(
+                        "pair %s: its UGVs went on at replica %s; the episode in progress "
+                        "here is not stored as aborted (it is reported there)",
+                        p.pair_id, elsewhere,
+                    )  # fmt: skip
+                    return
+                if not p.lost or not p.episode.frames:
+                    return  # the UGV came back while the fleet view was read
             self.pairs.end_episode(p)  # pending slots answered (stop: a UGV is lost)
             ep, p.episode = p.episode, type(p.episode)()
             now = time.time()

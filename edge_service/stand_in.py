@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_service.loading import codec_artifact_name
 from edge_service.policies import register_untrained_policies
-from ugvedge.artifacts import ArtifactStore
+from ugvedge.artifacts import ArtifactStore, codec_artifact_name
 from ugvedge.codec import fit_codec
 from ugvedge.config import ROLES, Settings
 

@@ -12,7 +12,6 @@ import math
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
@@ -21,6 +20,7 @@ import numpy as np
 from simulator.quiet import import_pybullet_quietly, quiet_stdout
 from ugvedge.config import SimSettings
 from ugvedge.stats import wilson_interval  # re-exported: summarize() and callers use it
+from ugvedge.workers import map_in_workers, worker_state
 
 import_pybullet_quietly()
 from simulator.world import PrivilegedState, WarehouseWorld  # noqa: E402
@@ -138,21 +138,18 @@ def run_episode(
 
 
 # --------------------------------------------------------------------------- many episodes
-_WORKER: dict[str, Any] = {}
-
-
-def _worker_init(sim_json: str, controller: str) -> None:
+def _worker_init(sim_json: str, controller: str) -> dict[str, Any]:
     sim = SimSettings.model_validate_json(sim_json)
     with quiet_stdout():
-        _WORKER["world"] = WarehouseWorld(sim)
-    _WORKER["controller"] = controller
-    _WORKER["sim"] = sim
+        world = WarehouseWorld(sim)
+    return {"world": world, "controller": controller, "sim": sim}
 
 
 def _worker_run(args: tuple[int, float]) -> EpisodeResult:
     seed, delay_s = args
-    ctrl = CONTROLLERS[_WORKER["controller"]](_WORKER["sim"])
-    return run_episode(_WORKER["world"], ctrl, seed, delay_s=delay_s)
+    w = worker_state()
+    ctrl = CONTROLLERS[w["controller"]](w["sim"])
+    return run_episode(w["world"], ctrl, seed, delay_s=delay_s)
 
 
 def run_episodes(
@@ -172,21 +169,16 @@ def run_episodes(
     bar = tqdm(total=len(seeds), desc=f"eval {controller}", unit="ep", disable=not progress)
     results: list[EpisodeResult] = []
     try:
-        if workers <= 1:
-            _worker_init(sim.model_dump_json(), controller)
-            try:
-                for seed in seeds:
-                    results.append(_worker_run((int(seed), delay_s)))
-                    _progress(bar, results)
-            finally:
-                _WORKER.pop("world").close()
-        else:
-            with ProcessPoolExecutor(
-                workers, initializer=_worker_init, initargs=(sim.model_dump_json(), controller)
-            ) as pool:
-                for res in pool.map(_worker_run, [(int(s), delay_s) for s in seeds]):
-                    results.append(res)
-                    _progress(bar, results)
+        for res in map_in_workers(
+            _worker_init,
+            (sim.model_dump_json(), controller),
+            _worker_run,
+            [(int(s), delay_s) for s in seeds],
+            workers=workers,
+            close=lambda w: w["world"].close(),
+        ):
+            results.append(res)
+            _progress(bar, results)
     finally:
         bar.close()
     return results

@@ -38,6 +38,7 @@ from simulator.lockstep import LockStepWorld, SteppableWorld, WorldRequestError,
 from ugvedge.config import Settings
 from ugvedge.frames import FrameError, role_from_proto
 from ugvedge.lenient_rpc import add_lenient_service
+from ugvedge.rpc_options import message_options
 from ugvedge.v1 import common_pb2, world_pb2, world_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -49,12 +50,7 @@ _HEALTH = health_pb2.DESCRIPTOR.services_by_name["Health"]
 STATUS_REPLY_MARGIN_S = 0.1
 
 
-def grpc_options(max_message_bytes: int) -> list[tuple[str, int]]:
-    """Channel/server options raising the message limits for 20k-point scans."""
-    return [
-        ("grpc.max_send_message_length", int(max_message_bytes)),
-        ("grpc.max_receive_message_length", int(max_message_bytes)),
-    ]
+grpc_options = message_options  # the world's channel and server: message limits only
 
 
 def status_proto(s: WorldSnapshot) -> world_pb2.WorldStatus:

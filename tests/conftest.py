@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import ipaddress
+import selectors
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,7 +13,9 @@ from typing import Any
 
 import pytest
 
-import ugvedge  # noqa: F401 - gRPC runtime settings before a test module loads grpc
+from ugvedge.grpc_runtime import configure_grpc_runtime
+
+configure_grpc_runtime()  # the test session is a process entry point: before grpc loads
 
 
 @dataclass(frozen=True)
@@ -260,3 +264,47 @@ def pg_url(postgres_server: PostgresServer) -> str:
     with psycopg.connect(postgres_server.url(), autocommit=True) as conn:
         conn.execute(f"CREATE DATABASE {name}")
     return postgres_server.url(name)
+
+
+# -- an injectable clock for asyncio timers ------------------------------------------------------
+class _VirtualTimeSelector(selectors.DefaultSelector):
+    """A selector whose waits take no wall time: ready I/O is returned at once, and a wait for
+    ``timeout`` seconds with nothing ready advances the virtual clock by ``timeout`` instead."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.now = 0.0
+
+    def select(self, timeout: float | None = None):  # type: ignore[override]
+        events = super().select(0)
+        if events:
+            return events
+        if timeout is None:  # nothing scheduled: real I/O (a thread's call_soon_threadsafe)
+            return super().select(0.01)
+        self.now += timeout
+        return []
+
+
+class VirtualTimeLoop(asyncio.SelectorEventLoop):
+    """An event loop on a virtual clock: ``loop.time()``, ``call_later``/``call_at`` and
+    ``asyncio.sleep`` run on it, so code timed by its loop (deadline queues, abort timers) is
+    tested at exact instants, without sleeping and without a machine's load moving them."""
+
+    def __init__(self) -> None:
+        self._virtual = _VirtualTimeSelector()
+        super().__init__(self._virtual)
+
+    def time(self) -> float:
+        return self._virtual.now
+
+
+def run_virtual(coro: Any) -> Any:
+    """``asyncio.run`` on a ``VirtualTimeLoop``."""
+    with asyncio.Runner(loop_factory=VirtualTimeLoop) as runner:
+        return runner.run(coro)
+
+
+@pytest.fixture
+def virtual_time() -> Any:
+    """``virtual_time(coro)`` runs ``coro`` on an event loop with a virtual clock."""
+    return run_virtual

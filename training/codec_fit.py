@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 
 from training.scan_dataset import EpisodeRecord, collect, read_shard, run_episode, write_shard
+from ugv_client.loadgen.sources import TRACE_FORMAT
 from ugvedge.codec import LsaCodec, PrefixCodec
 from ugvedge.config import ROLES, Settings
 
 log = logging.getLogger(__name__)
 
 REPORT_K = (1, 19, 22, 64, 127)
-TRACE_FORMAT = "ugvedge.latent_traces/1"
 
 
 def reconstruction_mse_curve(codec: LsaCodec | PrefixCodec, x: np.ndarray) -> np.ndarray:
@@ -212,7 +212,7 @@ def fit_codecs(
 
     from training.encoder_pretrain import dataset_fingerprint, dump_json, progress_bar
     from ugv_client.artifacts_loader import encoder_artifact_name, load_encoder
-    from ugvedge.artifacts import ArtifactStore
+    from ugvedge.artifacts import ArtifactStore, codec_artifact_name
 
     pt = settings.pretrain
     torch.set_num_threads(pt.torch_threads)
@@ -273,7 +273,7 @@ def fit_codecs(
             codec = cls.fit(corpus[role])
             c = _curves(codec, corpus[role], held)
             curves[role][cls.codec_id] = c
-            name = f"codec_{cls.codec_id}_{role}"
+            name = codec_artifact_name(settings, role, cls.codec_id)
             path = codec.save(models_dir / f"{name}.npz")
             meta = {
                 "role": role,

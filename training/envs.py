@@ -19,8 +19,8 @@
   gamma * Phi(s_{t+1}) - Phi(s_t), Phi = -w6 * d_box / D / (1 - gamma) (Ng et al. 1999: the
   optimal policy is unchanged; Phi of the final state is kept, so failing far from the zone is
   not rewarded). It turns the w6 level, which s3 cannot see (no goal distance in it), into
-  progress per slot, so the critic's return no longer depends on where in the route a slot is
-  and the w7 latency term is no longer drowned by value error. ``info["r3"]`` is the paper's
+  progress per slot, so that the critic's return does not depend on where in the route a slot
+  is and the w7 latency term is not drowned by value error. ``info["r3"]`` is the paper's
   r3 alone (what the CSV and the figures report).
 
 Episodes draw their layout seed from ``split`` with the env's seeded RNG (``reset(seed=...)``);

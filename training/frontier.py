@@ -188,6 +188,9 @@ def run_fingerprint(settings: Settings, artifacts: dict[str, Any]) -> dict[str, 
     the LiDAR preset applied), the k strategies' own settings and the artifacts' hashes."""
     d = settings.model_dump(mode="json")
     e = d["edge"]
+    if d["sim"].get("lidar_backend") == "pybullet":
+        # the reference caster hashes as runs recorded before the backend setting existed
+        del d["sim"]["lidar_backend"]
     relevant = {
         **{k: d[k] for k in ("sim", "channel", "codec", "reward", "encoder")},
         "edge": {

@@ -28,14 +28,14 @@ import json
 import logging
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ugvedge.config import ROLES, Settings
+from ugvedge.config import ROLES, Phase1Settings, Settings
+from ugvedge.workers import map_in_workers, worker_state
 
 log = logging.getLogger(__name__)
 
@@ -58,22 +58,34 @@ EPISODE_FIELDS = [
 ]
 
 
+_DEFAULTS = Phase1Settings()  # the defaults live in the settings model (ugvedge/config.py)
+
+
 @dataclass
 class Phase1Config:
-    seed: int = 0
-    rounds: int = 4
-    episodes_per_round: int = 16
-    episodes_round0: int = 48  # the expert-only round (cheap: no students to run)
-    betas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)
-    epochs: int = 30
-    batch_size: int = 256
-    lr: float = 1e-3
-    net_arch: tuple[int, ...] = (256, 256)
-    action_std: float = 0.05
-    val_episodes: int = 12
-    lidar_preset: str | None = "light"
-    workers: int = 2
-    untrained: bool = False  # tests: untrained encoders + dev codec
+    """One phase-1 run: the fields of settings.phase1 (``from_settings``), plus the developer
+    switch ``untrained`` (untrained encoders + dev codec: tests, never registered)."""
+
+    seed: int = _DEFAULTS.seed
+    rounds: int = _DEFAULTS.rounds
+    episodes_per_round: int = _DEFAULTS.episodes
+    episodes_round0: int = _DEFAULTS.episodes_round0
+    betas: tuple[float, ...] = _DEFAULTS.betas
+    epochs: int = _DEFAULTS.epochs
+    batch_size: int = _DEFAULTS.batch_size
+    lr: float = _DEFAULTS.lr
+    net_arch: tuple[int, ...] = _DEFAULTS.net_arch
+    action_std: float = _DEFAULTS.action_std
+    val_episodes: int = _DEFAULTS.val_episodes
+    lidar_preset: str | None = _DEFAULTS.lidar_preset
+    workers: int = _DEFAULTS.workers
+    untrained: bool = False
+
+    @classmethod
+    def from_settings(cls, p: Phase1Settings, *, untrained: bool = False) -> Phase1Config:
+        d = p.model_dump()
+        d["episodes_per_round"] = d.pop("episodes")
+        return cls(**d, untrained=untrained)
 
 
 # --------------------------------------------------------------------------- the PPO students
@@ -149,10 +161,7 @@ def fit_student(
 
 
 # --------------------------------------------------------------------------- rollouts (workers)
-_W: dict[str, Any] = {}
-
-
-def _worker_init(settings_json: str, cfg_json: str, student_dir: str | None) -> None:
+def _worker_init(settings_json: str, cfg_json: str, student_dir: str | None) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
@@ -171,7 +180,16 @@ def _worker_init(settings_json: str, cfg_json: str, student_dir: str | None) -> 
 
         d = Path(student_dir)
         policies = PolicySet(load_ppo("pi1", d / "pi1.zip"), load_ppo("pi2", d / "pi2.zip"), None)
-    _W.update(settings=settings, pair=pair, expert=ExpertController(pair.sim), policies=policies)
+    return {
+        "settings": settings,
+        "pair": pair,
+        "expert": ExpertController(pair.sim),
+        "policies": policies,
+    }
+
+
+def _close_pair(w: dict[str, Any]) -> None:
+    w["pair"].close()
 
 
 def _rollout(args: tuple[int, int, float, int, bool]) -> dict[str, Any]:
@@ -181,14 +199,15 @@ def _rollout(args: tuple[int, int, float, int, bool]) -> dict[str, Any]:
     from training.rewards import control_rewards, terminal_reward
 
     world_seed, ep_seed, beta, _round, record = args
-    settings: Settings = _W["settings"]
-    pair = _W["pair"]
+    w = worker_state()
+    settings: Settings = w["settings"]
+    pair = w["pair"]
     c = settings.codec
     rng = np.random.default_rng(ep_seed)
     kf, kr = (int(v) for v in rng.integers(c.k_min, c.k_max + 1, size=2))
     t0 = time.perf_counter()
     scan_mode = record == "scans"  # expert-only: keep raw scans, encode later (relabel_scans)
-    if scan_mode and (_W["policies"] is not None or beta < 1.0):
+    if scan_mode and (w["policies"] is not None or beta < 1.0):
         raise ValueError("scan recording is for expert-driven (beta = 1) rollouts only")
     enc = not scan_mode
     rec: dict[str, list] = {k: [] for k in SCAN_KEYS}
@@ -198,7 +217,7 @@ def _rollout(args: tuple[int, int, float, int, bool]) -> dict[str, Any]:
     r1s, r2s = [], []
     outcome = None
     while outcome is None:
-        cmd_e = pair.expert_commands(frames, _W["expert"])
+        cmd_e = pair.expert_commands(frames, w["expert"])
         lab = expert_action01(cmd_e, pair.sim, frames.slot)
         if scan_mode:
             st = frames.state
@@ -215,8 +234,8 @@ def _rollout(args: tuple[int, int, float, int, bool]) -> dict[str, Any]:
             obs.append(frames.control_obs(settings))
             a1.append(lab["front"])
             a2.append(lab["rear"])
-        if _W["policies"] is not None and rng.random() >= beta:
-            cmd = pair.edge_slot(frames, _W["policies"], hold).commands
+        if w["policies"] is not None and rng.random() >= beta:
+            cmd = pair.edge_slot(frames, w["policies"], hold).commands
         else:
             cmd = cmd_e
         outcome = pair.apply(frames, cmd)
@@ -265,17 +284,11 @@ def _rollout(args: tuple[int, int, float, int, bool]) -> dict[str, Any]:
 
 def _map(settings: Settings, cfg: Phase1Config, student_dir: Path | None, jobs: list, on_result):
     init = (settings.model_dump_json(), json.dumps(asdict(cfg)), str(student_dir or ""))
-    if cfg.workers <= 1:
-        _worker_init(*init)
-        try:
-            for job in jobs:
-                on_result(job, _rollout(job))
-        finally:
-            _W.pop("pair").close()
-        return
-    with ProcessPoolExecutor(cfg.workers, initializer=_worker_init, initargs=init) as pool:
-        for job, res in zip(jobs, pool.map(_rollout, jobs), strict=True):
-            on_result(job, res)
+    results = map_in_workers(
+        _worker_init, init, _rollout, jobs, workers=cfg.workers, close=_close_pair
+    )
+    for job, res in zip(jobs, results, strict=True):
+        on_result(job, res)
 
 
 # --------------------------------------------------------------------------- the DAgger loop
@@ -489,7 +502,8 @@ def relabel_scans(pair: Any, settings: Settings, path: Path) -> dict[str, np.nda
 
 def _relabel_job(job: tuple[str, str, int]) -> dict[str, Any]:
     src, dst, i = job
-    data = relabel_scans(_W["pair"], _W["settings"], Path(src))
+    w = worker_state()
+    data = relabel_scans(w["pair"], w["settings"], Path(src))
     np.savez(dst, **data)
     with np.load(src) as d:
         return {"phase": 1, "round": 0, "episode": i, **json.loads(str(d["row"]))}
@@ -513,15 +527,8 @@ def _relabel_all(
             csv.DictWriter(f, EPISODE_FIELDS).writerow(row)
         bar.update(1)
 
-    if cfg.workers <= 1:
-        _worker_init(*init)
-        try:
-            for job in jobs:
-                write(_relabel_job(job))
-        finally:
-            _W.pop("pair").close()
-    else:
-        with ProcessPoolExecutor(cfg.workers, initializer=_worker_init, initargs=init) as pool:
-            for row in pool.map(_relabel_job, jobs):
-                write(row)
+    for row in map_in_workers(
+        _worker_init, init, _relabel_job, jobs, workers=cfg.workers, close=_close_pair
+    ):
+        write(row)
     bar.close()

@@ -1,11 +1,14 @@
 """Phase 2: pi3 (SB3 PPO, MultiDiscrete [127, 127]) on KSelect-v0 with pi1*, pi2* frozen.
 
 Seeded; ``n_envs`` KSelect envs in a SubprocVecEnv (each worker sets torch threads to 1) or a
-DummyVecEnv for one. Callbacks: a tqdm bar; per-episode CSV rows (reward per step, success, k);
-TensorBoard (SB3's logger + ours); a checkpoint (``checkpoints/latest.zip`` + ``state.json``)
-every ``checkpoint_every`` steps, so ``resume=True`` continues from the last one with
-``reset_num_timesteps=False``; a validation pass every ``eval_every`` steps on validation seeds
-(deterministic pi3) keeping ``best.zip`` (highest success, then lowest mean k).
+DummyVecEnv for one. Callbacks: a tqdm bar and per-episode CSV rows (reward per step, success,
+k) with TensorBoard scalars (SB3's logger); SB3's ``CheckpointCallback`` every
+``checkpoint_every`` steps, kept as one resumable ``checkpoints/latest.zip`` + ``state.json``,
+so ``resume=True`` continues from the last one with ``reset_num_timesteps=False``; every
+``eval_every`` steps (SB3's ``EveryNTimesteps``) a validation pass on validation seeds
+(deterministic pi3) keeping ``best.zip`` (highest success, then highest r3 per step). SB3's
+``EvalCallback`` does not fit: it ranks by mean episode reward on an evaluation env, the run
+ranks by validation success first, on fixed validation seeds with pi1*/pi2* frozen.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ugvedge.config import Settings
+from ugvedge.config import Phase2Settings, Settings
 
 log = logging.getLogger(__name__)
 
@@ -41,34 +45,59 @@ EPISODE_FIELDS = [
 ]
 
 
+_DEFAULTS = Phase2Settings()  # the defaults live in the settings model (ugvedge/config.py)
+
+
+def rollout_batch_size(n_steps: int, n_envs: int) -> int:
+    """PPO minibatch: 256 slots, or the whole rollout when it is smaller."""
+    return min(256, n_steps * n_envs)
+
+
+def rollout_checkpoint_every(n_steps: int, n_envs: int) -> int:
+    """A checkpoint every rollout (at least every 64 steps)."""
+    return max(n_steps * n_envs, 64)
+
+
 @dataclass
 class Phase2Config:
-    seed: int = 0
-    total_steps: int = 40_000
-    n_envs: int = 2
-    n_steps: int = 512
-    batch_size: int = 256
-    n_epochs: int = 10
-    lr: float = 3e-4
-    # r3's latency term is paid one slot after the k that caused it; a short horizon keeps the
-    # terminal +-10 and the slow box-distance term from drowning it (docs/TRAINING.md)
-    gamma: float = 0.9
-    gae_lambda: float = 0.9
-    ent_coef: float = 0.001
-    head: str = "smooth"  # "smooth": ugvedge.k_policy.SmoothKPolicy; "mlp": SB3's MlpPolicy
-    shaping: bool = True  # potential-based shaping of the w6 term (training/envs.py, KSelect)
-    net_arch: tuple[int, ...] = (256, 256)
-    checkpoint_every: int = 2048
-    eval_every: int = 8192
-    eval_episodes: int = 6
-    lidar_preset: str | None = "light"
+    """One phase-2 run: the fields of settings.phase2 (``from_settings``; ``steps`` is
+    ``total_steps``, ``envs`` is ``n_envs``), the frozen pi1/pi2, a warm start, and the developer
+    switch ``untrained`` (untrained encoders + dev codec: tests, never registered)."""
+
+    seed: int = _DEFAULTS.seed
+    total_steps: int = _DEFAULTS.steps
+    n_envs: int = _DEFAULTS.envs
+    n_steps: int = _DEFAULTS.n_steps
+    batch_size: int = rollout_batch_size(_DEFAULTS.n_steps, _DEFAULTS.envs)
+    n_epochs: int = _DEFAULTS.n_epochs
+    lr: float = _DEFAULTS.lr
+    gamma: float = _DEFAULTS.gamma
+    gae_lambda: float = _DEFAULTS.gae_lambda
+    ent_coef: float = _DEFAULTS.ent_coef
+    head: str = _DEFAULTS.head
+    shaping: bool = _DEFAULTS.shaping
+    net_arch: tuple[int, ...] = _DEFAULTS.net_arch
+    checkpoint_every: int = rollout_checkpoint_every(_DEFAULTS.n_steps, _DEFAULTS.envs)
+    eval_every: int = _DEFAULTS.eval_every
+    eval_episodes: int = _DEFAULTS.eval_episodes
+    lidar_preset: str | None = _DEFAULTS.lidar_preset
     pi1_path: str = ""
     pi2_path: str = ""
-    w6: float = 0.8
-    w7: float = 0.2
-    coherence_slots: int = 1
+    w6: float = _DEFAULTS.w6
+    w7: float = _DEFAULTS.w7
+    coherence_slots: int = _DEFAULTS.coherence_slots
     untrained: bool = False
     init_from: str = ""  # warm start: a pi3 zip whose weights seed a fresh run (the sweep)
+
+    @classmethod
+    def from_settings(cls, p: Phase2Settings, **kw: Any) -> Phase2Config:
+        """settings.phase2 as a run; ``kw``: pi1_path, pi2_path, untrained, init_from, or any
+        field to override."""
+        d = p.model_dump()
+        d["total_steps"], d["n_envs"] = d.pop("steps"), d.pop("envs")
+        d["batch_size"] = rollout_batch_size(d["n_steps"], d["n_envs"])
+        d["checkpoint_every"] = rollout_checkpoint_every(d["n_steps"], d["n_envs"])
+        return cls(**(d | kw))
 
 
 def _env_fn(settings_json: str, cfg: Phase2Config, rank: int, split: str = "train"):
@@ -144,7 +173,12 @@ def train_phase2(
     """Train (or resume) pi3; returns the summary (also run_dir/summary.json)."""
     import torch
     from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.callbacks import (
+        BaseCallback,
+        CallbackList,
+        CheckpointCallback,
+        EveryNTimesteps,
+    )
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     from tqdm import tqdm
 
@@ -209,7 +243,54 @@ def train_phase2(
             log.info("pi3 initialised from %s", cfg.init_from)
     t_start = time.perf_counter() - float(state["wall_s"])
 
-    class _Cb(BaseCallback):
+    def save_checkpoint(model: Any) -> None:
+        """``latest.tmp.zip`` (written) replaces ``latest.zip``; state.json beside it."""
+        ckpt.with_name("latest.tmp.zip").replace(ckpt)
+        state["timesteps"] = int(model.num_timesteps)
+        state["wall_s"] = time.perf_counter() - t_start
+        state_path.write_text(json.dumps(state, indent=2))
+
+    class _Latest(CheckpointCallback):
+        """SB3's checkpoint every ``save_freq`` calls, kept as one resumable file: it saves to
+        latest.tmp.zip, which then replaces latest.zip (a kill mid-save keeps the last one)."""
+
+        def _checkpoint_path(self, checkpoint_type: str = "", extension: str = "") -> str:
+            return str(ckpt.with_name(f"latest.tmp{checkpoint_type}.{extension}"))
+
+        def save(self) -> None:
+            self.model.save(self._checkpoint_path(extension="zip"))
+            save_checkpoint(self.model)
+
+        def _on_step(self) -> bool:
+            due = self.n_calls % self.save_freq == 0
+            super()._on_step()
+            if due:
+                save_checkpoint(self.model)
+            return True
+
+    class _Validate(BaseCallback):
+        """Validation episodes (deterministic pi3, validation seeds; ``best.zip``: the highest
+        success, then the highest r3 per step), then a checkpoint."""
+
+        def __init__(self, latest: _Latest) -> None:
+            super().__init__()
+            self.latest = latest
+
+        def _on_step(self) -> bool:
+            v = validate_pi3(self.model, settings, cfg, cfg.eval_episodes)
+            v["timestep"] = int(self.model.num_timesteps)
+            state["val"].append(v)
+            for k in ("success_rate", "mean_k_front", "mean_k_rear", "reward_per_step"):
+                self.logger.record(f"val/{k}", v[k])
+            best = max(state["val"], key=lambda x: (x["success_rate"], x["reward_per_step"]))
+            if best is v:
+                self.model.save(str(run_dir / "best.zip"))
+            self.latest.save()
+            return True
+
+    class _Episodes(BaseCallback):
+        """Per-episode CSV rows and TensorBoard scalars (the paper's r3, k), a progress bar."""
+
         def __init__(self) -> None:
             super().__init__()
             self.acc = [dict(r=0.0, n=0, kf=0, kr=0) for _ in range(cfg.n_envs)]
@@ -219,8 +300,6 @@ def train_phase2(
                 desc=f"phase2 pi3 w6={cfg.w6} w7={cfg.w7}",
                 disable=not progress,
             )
-            self.last_ckpt = int(state["timesteps"])
-            self.last_eval = int(state["timesteps"])
 
         def _on_step(self) -> bool:
             infos, dones = self.locals["infos"], self.locals["dones"]
@@ -255,53 +334,38 @@ def train_phase2(
                     self.logger.record("episode/mean_k_rear", row["mean_k_rear"])
                     self.acc[i] = dict(r=0.0, n=0, kf=0, kr=0)
             self.bar.update(len(infos))
-            if self.num_timesteps - self.last_ckpt >= cfg.checkpoint_every:
-                self._checkpoint()
-            if cfg.eval_every and self.num_timesteps - self.last_eval >= cfg.eval_every:
-                self._validate()
             return True
-
-        def _checkpoint(self) -> None:
-            self.last_ckpt = self.num_timesteps
-            tmp = ckpt.with_name("latest.tmp.zip")
-            self.model.save(str(tmp))
-            tmp.replace(ckpt)
-            state["timesteps"] = int(self.num_timesteps)
-            state["wall_s"] = time.perf_counter() - t_start
-            state_path.write_text(json.dumps(state, indent=2))
-
-        def _validate(self) -> None:
-            self.last_eval = self.num_timesteps
-            v = validate_pi3(self.model, settings, cfg, cfg.eval_episodes)
-            v["timestep"] = int(self.num_timesteps)
-            state["val"].append(v)
-            for k in ("success_rate", "mean_k_front", "mean_k_rear", "reward_per_step"):
-                self.logger.record(f"val/{k}", v[k])
-            best = max(state["val"], key=lambda x: (x["success_rate"], x["reward_per_step"]))
-            if best is v:
-                self.model.save(str(run_dir / "best.zip"))
-            self._checkpoint()
 
         def _on_training_end(self) -> None:
             self.bar.close()
 
-    remaining = cfg.total_steps - int(model.num_timesteps if resume and ckpt.exists() else 0)
-    cb = _Cb()
+    resumed = resume and ckpt.exists()
+    remaining = cfg.total_steps - int(model.num_timesteps if resumed else 0)
+    # SB3 counts a callback's calls (one per vector step, n_envs timesteps each)
+    latest = _Latest(max(1, math.ceil(cfg.checkpoint_every / cfg.n_envs)), str(ckpt.parent))
+    validate = _Validate(latest)
+    episodes = _Episodes()
+    callbacks = [episodes, latest]
+    if cfg.eval_every:
+        every = EveryNTimesteps(cfg.eval_every, validate)
+        every.last_time_trigger = int(state["timesteps"])  # a resumed run: from its checkpoint
+        callbacks.append(every)
     try:
         if remaining > 0:
             model.learn(
                 remaining,
-                callback=cb,
-                reset_num_timesteps=not (resume and ckpt.exists()),
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=not resumed,
                 tb_log_name="pi3",
             )
-        else:  # resumed a finished run (e.g. to register it): the callback never got the model
-            cb.init_callback(model)
-            cb.num_timesteps = int(model.num_timesteps)
-        cb._checkpoint()
+        else:  # resumed a finished run (e.g. to register it): the callbacks never got the model
+            for cb in (latest, validate):
+                cb.init_callback(model)
+            episodes.bar.close()
+        latest.save()
         last = state["val"][-1]["timestep"] if state["val"] else None
         if cfg.eval_every and last != int(model.num_timesteps):  # not twice for one step count
-            cb._validate()
+            validate.on_step()
     finally:
         venv.close()
     model.save(str(run_dir / "final.zip"))

@@ -10,24 +10,18 @@ from __future__ import annotations
 from pathlib import Path
 
 from ugv_client.encoder import EncoderCheckpointError, OnboardEncoder
-from ugvedge.artifacts import ArtifactError, ArtifactStore
+from ugvedge.artifacts import (  # the names are the core's; re-exported for the loaders' callers
+    ArtifactError,
+    ArtifactStore,
+    codec_artifact_name,
+    encoder_artifact_name,
+)
 from ugvedge.codec import CodecError, LsaCodec, PrefixCodec, load_codec
-from ugvedge.config import ROLES, Settings
+from ugvedge.config import Settings
 
 
 class ModelArtifactError(RuntimeError):
     """A shipped encoder/codec that is missing, unregistered, tampered or of the wrong kind."""
-
-
-def encoder_artifact_name(role: str) -> str:
-    _check_role(role)
-    return f"encoder_{role}"
-
-
-def codec_artifact_name(settings: Settings, role: str, codec_id: str | None = None) -> str:
-    """Name of a role's codec basis (settings.edge.codec_artifact, e.g. ``codec_lsa_front``)."""
-    _check_role(role)
-    return settings.edge.codec_artifact.format(codec=codec_id or settings.codec.codec, role=role)
 
 
 def _store(settings: Settings, models_dir: str | Path | None) -> ArtifactStore:
@@ -81,8 +75,3 @@ def load_role_codec(
             f"{settings.codec.latent_dim}"
         )
     return codec
-
-
-def _check_role(role: str) -> None:
-    if role not in ROLES:
-        raise ValueError(f"role must be one of {ROLES}, got {role!r}")

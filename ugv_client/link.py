@@ -21,6 +21,7 @@ from ugv_client.onboard import OnboardStack
 from ugvedge import __version__
 from ugvedge.config import Settings
 from ugvedge.frames import role_to_proto
+from ugvedge.rpc_options import channel_options
 from ugvedge.tls import aio_channel
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 
@@ -34,21 +35,6 @@ class LinkDown(Exception):
 @dataclass(frozen=True)
 class _StreamEnd:
     why: str
-
-
-def channel_options(settings: Settings) -> list[tuple[str, int]]:
-    s = settings.service
-    return [
-        ("grpc.max_send_message_length", s.max_message_bytes),
-        ("grpc.max_receive_message_length", s.max_message_bytes),
-        ("grpc.keepalive_time_ms", int(s.keepalive_time_s * 1000)),
-        ("grpc.keepalive_timeout_ms", int(s.keepalive_timeout_s * 1000)),
-        ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.http2.max_pings_without_data", 0),
-        # reconnect quickly after the edge/proxy comes back (our own backoff paces Joins)
-        ("grpc.initial_reconnect_backoff_ms", 100),
-        ("grpc.max_reconnect_backoff_ms", 1000),
-    ]
 
 
 class EdgeLink:
@@ -88,7 +74,9 @@ class EdgeLink:
         A codec mismatch is not a link problem: CodecMismatchError goes to the caller."""
         await self.disconnect()
         if self._channel is None:
-            self._channel = aio_channel(self.target, self.settings, channel_options(self.settings))
+            self._channel = aio_channel(
+                self.target, self.settings, channel_options(self.settings, fast_reconnect=True)
+            )
             self._stub = edge_pb2_grpc.EdgeOffloadStub(self._channel)
         assert self._stub is not None
         try:

@@ -18,7 +18,27 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from ugvedge.config import ROLES, Settings
+
 MANIFEST_NAME = "manifest.json"
+
+
+def encoder_artifact_name(role: str) -> str:
+    """Name of a role's on-board encoder artifact (``encoder_front``, ``encoder_rear``)."""
+    _check_role(role)
+    return f"encoder_{role}"
+
+
+def codec_artifact_name(settings: Settings, role: str, codec_id: str | None = None) -> str:
+    """Name of a role's codec basis: the ``settings.edge.codec_artifact`` template (e.g.
+    ``codec_lsa_front``) for ``codec_id`` (default: settings.codec.codec)."""
+    _check_role(role)
+    return settings.edge.codec_artifact.format(codec=codec_id or settings.codec.codec, role=role)
+
+
+def _check_role(role: str) -> None:
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
 
 
 class ArtifactError(RuntimeError):

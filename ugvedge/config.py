@@ -277,6 +277,38 @@ class ServiceSettings(BaseModel):
     proxy_max_queued_frames: int = Field(
         64, gt=0, description="proxy: frames held per stream before it is refused"
     )
+    edge_targets: list[str] = Field(
+        default_factory=list,
+        description="proxy: the edge replicas (host:port each) it routes pairs over by "
+        "rendezvous hashing (docs/SCALING.md); empty = the one edge at edge_host:edge_port",
+    )
+    edge_targets_file: Path | None = Field(
+        None,
+        description="proxy: a file naming the edge replicas, one host:port per line (# starts "
+        "a comment); re-read when it changes (checked every proxy_health_interval_s); "
+        "replaces edge_targets when set",
+    )
+    proxy_health_interval_s: float = Field(
+        1.0,
+        gt=0,
+        description="proxy: probe each edge replica's gRPC health service this often (only "
+        "with two or more replicas)",
+    )
+    proxy_health_timeout_s: float = Field(
+        0.5, gt=0, description="proxy: a health probe not answered this fast has failed"
+    )
+    proxy_health_failures: int = Field(
+        2,
+        ge=1,
+        description="proxy: consecutive failed probes that take a replica out of the healthy "
+        "set (its pairs' streams are ended and the pairs placed on a healthy replica)",
+    )
+    proxy_pair_forget_s: float = Field(
+        300.0,
+        gt=0,
+        description="proxy: a pair with no call through the proxy for this long loses its "
+        "sticky replica; its next Join is placed by hashing over the healthy replicas again",
+    )
     ugv_downlink_deadline_s: float = Field(
         2.0, gt=0, description="ugv: no downlink this long after a frame -> zero velocity"
     )
@@ -306,6 +338,16 @@ class ServiceSettings(BaseModel):
     def _tls_pair(self) -> ServiceSettings:
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError("service.tls_cert_file and service.tls_key_file go together")
+        return self
+
+    @model_validator(mode="after")
+    def _probe_fits_interval(self) -> ServiceSettings:
+        # probes start every interval; one that may outlast it would make the failover bound
+        # (docs/SCALING.md) depend on the timeout instead
+        if self.proxy_health_timeout_s > self.proxy_health_interval_s:
+            raise ValueError(
+                "service.proxy_health_timeout_s must not exceed service.proxy_health_interval_s"
+            )
         return self
 
 
@@ -416,6 +458,59 @@ class PretrainSettings(BaseModel):
     codec_seed_offset: int = Field(500, ge=0, description="corpus: validation seeds from here")
     codec_trace_episodes: int = Field(3, ge=0, description="clean rollouts in latent_traces.npz")
     trace_seed_offset: int = Field(900, ge=0, description="traces: validation seeds from here")
+
+
+class Phase1Settings(BaseModel):
+    """Phase 1 by DAgger (`ugvedge train phase1`, training/phase1.py): pi1 and pi2 cloned from
+    the privileged expert, k varied, latency active. The command's flags are these fields."""
+
+    seed: int = Field(0, description="episode layouts, k draws, initial weights")
+    rounds: int = Field(4, gt=0, description="DAgger rounds")
+    episodes: int = Field(16, gt=0, description="episodes per round (rounds 1..)")
+    episodes_round0: int = Field(
+        48, gt=0, description="expert-only round 0 episodes (cheap: no students to run)"
+    )
+    betas: tuple[float, ...] = Field(
+        (1.0, 0.5, 0.25, 0.0), description="chance the expert drives, per round (the last repeats)"
+    )
+    epochs: int = Field(30, gt=0, description="BC epochs per round")
+    batch_size: int = Field(256, gt=0, description="BC minibatch (slots)")
+    lr: float = Field(1e-3, gt=0, description="BC Adam step")
+    net_arch: tuple[int, ...] = Field((256, 256), description="the students' actor MLP")
+    action_std: float = Field(0.05, gt=0, description="the students' Gaussian action std")
+    val_episodes: int = Field(12, gt=0, description="validation episodes per round")
+    lidar_preset: str = Field("light", description="LiDAR preset of the episodes")
+    workers: int = Field(2, gt=0, description="rollout worker processes")
+
+
+class Phase2Settings(BaseModel):
+    """Phase 2 (`ugvedge train phase2`, training/phase2.py): pi3 by PPO on KSelect-v0 with pi1*,
+    pi2* frozen. The command's flags are these fields."""
+
+    seed: int = Field(0, description="environment seeds, initial weights")
+    steps: int = Field(40_000, gt=0, description="PPO timesteps (slots)")
+    w6: float = Field(0.8, ge=0, description="r3's box-distance weight")
+    w7: float = Field(0.2, ge=0, description="r3's latency weight")
+    lidar_preset: str = Field("light", description="LiDAR preset of the episodes")
+    envs: int = Field(2, gt=0, description="SubprocVecEnv workers")
+    n_steps: int = Field(512, ge=8, description="PPO rollout per env")
+    n_epochs: int = Field(10, gt=0, description="PPO epochs per update")
+    lr: float = Field(3e-4, gt=0, description="Adam step")
+    # r3's latency term is paid one slot after the k that caused it; a short horizon keeps the
+    # terminal +-10 and the slow box-distance term from drowning it (docs/TRAINING.md)
+    gamma: float = Field(0.9, ge=0, le=1, description="discount")
+    gae_lambda: float = Field(0.9, ge=0, le=1, description="GAE lambda")
+    ent_coef: float = Field(0.001, ge=0, description="entropy bonus")
+    head: Literal["smooth", "mlp"] = Field(
+        "smooth", description="smooth: ugvedge.k_policy.SmoothKPolicy; mlp: SB3's MlpPolicy"
+    )
+    shaping: bool = Field(
+        True, description="potential-based shaping of r3's w6 term (training/envs.py, KSelect)"
+    )
+    net_arch: tuple[int, ...] = Field((256, 256), description="actor and critic MLP")
+    eval_every: int = Field(8192, ge=0, description="timesteps between validations (0: none)")
+    eval_episodes: int = Field(6, gt=0, description="validation episodes")
+    coherence_slots: int = Field(1, gt=0, description="hold g for N slots (1 = DESIGN.md)")
 
 
 class Phase1PpoSettings(BaseModel):
@@ -538,6 +633,8 @@ class Settings(BaseSettings):
     edge: EdgeSettings = Field(default_factory=EdgeSettings)
     encoder: EncoderSettings = Field(default_factory=EncoderSettings)
     pretrain: PretrainSettings = Field(default_factory=PretrainSettings)
+    phase1: Phase1Settings = Field(default_factory=Phase1Settings)
+    phase2: Phase2Settings = Field(default_factory=Phase2Settings)
     phase1_ppo: Phase1PpoSettings = Field(default_factory=Phase1PpoSettings)
     paths: PathSettings = Field(default_factory=PathSettings)
     log_level: str = "INFO"

@@ -1,4 +1,4 @@
-"""The project's statistics, in one place: binomial intervals and paired tests.
+"""The project's statistics, in one place: binomial intervals, paired tests, percentiles.
 
 Everything that reports a success rate or compares two strategies calls these, so an interval or
 a p value means the same thing in the eval JSON, the edge's stats API and the frontier.
@@ -12,6 +12,10 @@ a p value means the same thing in the eval JSON, the edge's stats API and the fr
   approximation, which is poor for the handful of discordant seeds a 100-episode run gives).
 - ``paired_bootstrap_p`` / ``bootstrap_mean_ci``: for per-episode continuous figures (the mean
   per-slot r3), whose distribution is skewed by failed episodes, so no normality is assumed.
+- ``quantile`` / ``quantiles``: nearest-rank percentiles of raw samples (latencies, round trips,
+  timings): the reported p99 is a value that was measured, never an interpolation between two.
+- ``hist_quantile`` / ``log_hist_quantile``: percentiles from histograms (the edge stores k and
+  T_up as histograms so that they merge across time buckets, pairs and restarts).
 
 Core module: numpy and the standard library only.
 """
@@ -25,8 +29,10 @@ import numpy as np
 
 _BOOT_CHUNK_VALUES = 4_000_000  # resampled values held in memory at once
 
+WILSON_Z = 1.96  # the z of every 95% interval the project reports
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+
+def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
     """Wilson score interval of ``successes`` out of ``n`` (95% with the default z).
 
     (0, 1) when n == 0: no episodes say nothing about the rate."""
@@ -38,7 +44,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     denom = 1.0 + z * z / n
     centre = (phat + z * z / (2 * n)) / denom
     half = z * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # at 0 or n successes the bound is exactly 0 or 1 (the sum above can miss it by an ulp)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return (lo, hi)
 
 
 def mcnemar_exact_p(b: int, c: int) -> float:
@@ -113,3 +122,79 @@ def bootstrap_mean_ci(
     alpha = (1.0 - level) / 2.0
     lo, hi = np.quantile(boot, [alpha, 1.0 - alpha])
     return (float(lo), float(hi))
+
+
+# -- percentiles ---------------------------------------------------------------------------------
+def quantile(samples: Sequence[float] | np.ndarray, q: float) -> float | None:
+    """Nearest-rank ``q``-quantile (q in [0, 1]) of raw samples; None when there are none.
+
+    The smallest sample with at least ``q`` of the samples at or below it (numpy's
+    ``inverted_cdf``)."""
+    if not 0.0 <= q <= 1.0:
+        raise ValueError(f"q must be in [0, 1], got {q}")
+    a = np.asarray(samples, dtype=np.float64).reshape(-1)
+    if a.size == 0:
+        return None
+    rank = max(1, math.ceil(q * a.size))
+    return float(np.partition(a, rank - 1)[rank - 1])
+
+
+def quantile_key(q: float) -> str:
+    """``p50`` for 0.5, ``p99`` for 0.99, ``p99.9`` for 0.999: the name of a percentile."""
+    return f"p{round(q * 100, 6):g}"
+
+
+def quantiles(
+    samples: Sequence[float] | np.ndarray,
+    qs: Sequence[float] = (0.5, 0.99),
+    *,
+    scale: float = 1.0,
+    ndigits: int | None = 3,
+) -> dict[str, float | None]:
+    """``{"p50": ..., "p99": ...}``: nearest-rank quantiles of ``samples`` times ``scale`` (1e3:
+    seconds to milliseconds), rounded to ``ndigits`` (None: not rounded); None when empty."""
+    out: dict[str, float | None] = {}
+    for q in qs:
+        v = quantile(samples, q)
+        if v is not None:
+            v = v * scale
+            if ndigits is not None:
+                v = round(v, ndigits)
+        out[quantile_key(q)] = v
+    return out
+
+
+def hist_quantile(hist: Sequence[int] | np.ndarray, q: float) -> int | None:
+    """Exact nearest-rank ``q``-quantile of an integer variable from its histogram (``hist[v]``
+    = how often v occurred); None if empty."""
+    h = np.asarray(hist, dtype=np.int64)
+    n = int(h.sum())
+    if n == 0:
+        return None
+    rank = max(1, math.ceil(q * n))
+    return int(np.searchsorted(np.cumsum(h), rank, side="left"))
+
+
+def log_hist_quantile(
+    hist: Sequence[int] | np.ndarray, edges: Sequence[float] | np.ndarray, q: float
+) -> float | None:
+    """``q``-quantile from a histogram over logarithmic bins (``hist[0]``: below ``edges[0]``,
+    ``hist[i]``: ``edges[i-1]..edges[i]``, the last: above ``edges[-1]``), interpolated
+    geometrically inside the bin (error bounded by the bin width); None if empty."""
+    h = np.asarray(hist, dtype=np.int64)
+    e = np.asarray(edges, dtype=np.float64)
+    n = int(h.sum())
+    if n == 0:
+        return None
+    rank = q * n
+    cum = np.cumsum(h)
+    i = min(int(np.searchsorted(cum, rank, side="left")), len(h) - 1)
+    if i == 0:
+        return float(e[0])
+    if i >= len(e):
+        return float(e[-1])
+    lo, hi = float(e[i - 1]), float(e[i])
+    below = float(cum[i - 1])
+    frac = (rank - below) / float(h[i]) if h[i] else 0.0
+    frac = min(max(frac, 0.0), 1.0)
+    return lo * (hi / lo) ** frac

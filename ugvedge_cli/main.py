@@ -1,6 +1,12 @@
-"""Entry point of the `ugvedge` console script."""
+"""Entry point of the `ugvedge` console script: the gRPC runtime settings first (they must be in
+the environment before any subcommand's module loads grpc), then the commands."""
 
+# ruff: noqa: E402 - the imports below come after configure_grpc_runtime() on purpose
 from __future__ import annotations
+
+from ugvedge.grpc_runtime import configure_grpc_runtime
+
+configure_grpc_runtime()
 
 import logging
 

@@ -26,6 +26,18 @@ def proxy(
     edge_port: int | None = typer.Option(
         None, "--edge-port", help="upstream edge port (default: service.edge_port)"
     ),
+    edge_targets: list[str] | None = typer.Option(
+        None,
+        "--edge-target",
+        help="an edge replica host:port (repeat for each; pairs are routed over them by "
+        "rendezvous hashing; default: service.edge_targets, else --edge-host:--edge-port)",
+    ),
+    edge_targets_file: str | None = typer.Option(
+        None,
+        "--edge-targets-file",
+        help="file naming the edge replicas, one host:port per line, re-read when it changes "
+        "(service.edge_targets_file)",
+    ),
     metrics_port: int | None = typer.Option(
         None,
         "--metrics-port",
@@ -55,6 +67,8 @@ def proxy(
             "proxy_port": port,
             "edge_host": edge_host,
             "edge_port": edge_port,
+            "edge_targets": edge_targets or None,
+            "edge_targets_file": edge_targets_file,
             "proxy_metrics_port": metrics_port,
             "tls_cert_file": tls_cert,
             "tls_key_file": tls_key,
@@ -69,11 +83,12 @@ def proxy(
     ):
         if not 0 <= value <= 65535:
             fail(f"{name} must be in 0..65535, got {value}")
-    if s.service.edge_port == 0:
+    single = not s.service.edge_targets and s.service.edge_targets_file is None
+    if single and s.service.edge_port == 0:
         fail("--edge-port must name the edge's port, not 0")
     try:
         asyncio.run(_serve(s, not no_metrics))
-    except OSError as exc:
+    except (OSError, ValueError) as exc:  # a port taken, a replica list that cannot be read
         fail(str(exc))
 
 

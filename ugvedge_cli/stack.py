@@ -1,5 +1,7 @@
-"""The local stack's service commands, written once: `ugvedge up` runs them as child processes
-and docker/compose.yaml runs the same ones (tests/cli/test_compose.py checks that they agree).
+"""The local stack, written once: its service commands (`ugvedge up` runs them as child
+processes and docker/compose.yaml runs the same ones; tests/cli/test_compose.py checks that they
+agree) and ``Launcher``, which starts them: `ugvedge up`, `ugvedge loadtest`, `ugvedge bench
+edge` and the tests that need real service processes all start and stop them through it.
 
 Also: which shipped artifacts a real run needs, and the explicitly requested, loudly labelled
 stand-in models directory for a run without them.
@@ -7,12 +9,23 @@ stand-in models directory for a run without them.
 
 from __future__ import annotations
 
+import json
 import shutil
+import sys
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from ugvedge.artifacts import ArtifactError, ArtifactStore
+from ugvedge.artifacts import (
+    ArtifactError,
+    ArtifactStore,
+    codec_artifact_name,
+    encoder_artifact_name,
+)
 from ugvedge.config import ROLES, Settings
+from ugvedge_cli.supervisor import Child, Supervisor
 
 SERVICES = ("world", "edge", "proxy", "ugv-front", "ugv-rear")
 HEALTH_CHECKED = ("world", "edge", "proxy")
@@ -102,10 +115,9 @@ def health_command(service: str, pair: int = 0) -> list[str]:
 # -- artifacts ------------------------------------------------------------------------------------
 def required_artifacts(settings: Settings) -> dict[str, str]:
     """Artifact name -> what it is, for a real (trained) run."""
-    out = {f"encoder_{r}": f"on-board PointNet++ encoder ({r})" for r in ROLES}
+    out = {encoder_artifact_name(r): f"on-board PointNet++ encoder ({r})" for r in ROLES}
     for r in ROLES:
-        name = settings.edge.codec_artifact.format(codec=settings.codec.codec, role=r)
-        out[name] = f"{settings.codec.codec} codec basis ({r})"
+        out[codec_artifact_name(settings, r)] = f"{settings.codec.codec} codec basis ({r})"
     for pi, name in settings.edge.policy_artifacts.items():
         out[name] = f"PPO policy {pi}"
     return out
@@ -163,3 +175,155 @@ def prepare_stand_in_models(settings: Settings, dest: Path, *, seed: int = 0) ->
             path = codec.save(dest / f"{name}_synthetic.npz")
             dst.register(name, path, f"codec_{codec.codec_id}", {"synthetic": True})
     return stand_ins
+
+
+# -- launching ------------------------------------------------------------------------------------
+class StackError(RuntimeError):
+    """A service process that exited, or did not get healthy or ready in time."""
+
+
+def ugvedge_argv() -> list[str]:
+    """How to start the `ugvedge` console script of this very environment."""
+    exe = Path(sys.executable).with_name("ugvedge")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ugvedge_cli.main"]
+
+
+def flatten_settings(d: dict[str, Any], prefix: str = "") -> list[str]:
+    """``{"paths": {"db_path": "x"}}`` -> ``["paths.db_path=x"]`` (values for ``--set``)."""
+    out: list[str] = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out += flatten_settings(v, key + ".")
+        else:
+            out.append(f"{key}={v if isinstance(v, str) else json.dumps(v)}")
+    return out
+
+
+def merge_settings(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """``a`` updated by ``b``, nested sections merged."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = (
+            merge_settings(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        )
+    return out
+
+
+def global_options(
+    overrides: dict[str, Any] | None = None,
+    extra: dict[str, Any] | None = None,
+    *,
+    log_level: str | None = None,
+    config_file: str | None = None,
+) -> list[str]:
+    """The `ugvedge` global options giving a child process this process's settings: the
+    ``--config`` file, the ``--set`` overrides, then ``extra`` (what the launching command sets
+    for its children: ports, the run's database, a stand-in models directory)."""
+    out: list[str] = []
+    if log_level:
+        out += ["--log-level", log_level]
+    if config_file:
+        out += ["--config", str(config_file)]
+    for item in flatten_settings(merge_settings(dict(overrides or {}), dict(extra or {}))):
+        out += ["--set", item]
+    return out
+
+
+def _probe(name: str) -> tuple[str, int]:
+    """Service name -> (health_cmd service, pair): ``world-2`` -> ("world", 2)."""
+    base, _, idx = name.partition("-")
+    return (base, int(idx)) if base == "world" and idx else (base, 0)
+
+
+class Launcher(Supervisor):
+    """`ugvedge` service processes (each in its own process group, logs under ``log_dir``):
+    ``start`` one, wait until services are healthy (``wait_healthy``: the probes of `ugvedge
+    health`) or an edge has written its ready file (``start_edge``), ``stop``/``kill`` one,
+    ``stop_all`` (also on leaving a ``with`` block). Failures raise ``StackError`` with the
+    child's last log lines."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        log_dir: Path,
+        *,
+        globals_: Iterable[str] = (),
+        prog: list[str] | None = None,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(log_dir, env=env)
+        self.settings = settings
+        self.globals = list(globals_)
+        self.prog = prog or ugvedge_argv()
+
+    def __enter__(self) -> Launcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+    def start_service(self, name: str, argv: list[str]) -> Child:
+        """``ugvedge <globals> <argv>`` as the child ``name``."""
+        return self.start(name, [*self.prog, *self.globals, *argv])
+
+    def check_children(self, allowed_exit: set[str] | None = None) -> None:
+        """StackError if a child exited (those in ``allowed_exit`` may exit with 0)."""
+        bad = self.failed(allowed_exit=allowed_exit)
+        if bad:
+            c = bad[0]
+            raise StackError(
+                f"{c.name} exited with code {c.proc.returncode}; last log lines "
+                f"({c.log_path}):\n{c.log_tail()}"
+            )
+
+    def wait_healthy(
+        self,
+        names: Iterable[str],
+        *,
+        timeout_s: float = 180.0,
+        allowed_exit: set[str] | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        """Until every service in ``names`` (world, world-1, edge, proxy) answers as healthy."""
+        from ugvedge_cli.health_cmd import check
+
+        pending = {_probe(n) for n in names}
+        deadline = time.monotonic() + timeout_s
+        while pending:
+            self.check_children(allowed_exit)
+            pending = {
+                p for p in pending if not check(p[0], self.settings, pair=p[1], timeout_s=1.0)[0]
+            }
+            if not pending:
+                return
+            if time.monotonic() > deadline:
+                names_left = sorted(f"{b}-{i}" if i else b for b, i in pending)
+                raise StackError(f"not healthy after {timeout_s:.0f} s: {names_left}")
+            sleep(0.3)
+
+    def start_edge(
+        self,
+        name: str = "edge",
+        argv: Iterable[str] = (),
+        *,
+        free_ports: bool = False,
+        timeout_s: float = 120.0,
+    ) -> tuple[Child, dict[str, Any]]:
+        """Start `ugvedge edge` (``--host 127.0.0.1 --port 0 --admin-port 0`` with
+        ``free_ports``) and wait for its ready file; the child and the file's content (pid,
+        grpc_port, admin_port)."""
+        ready = self.log_dir / f"{name}.ready.json"
+        ready.unlink(missing_ok=True)
+        ports = ["--host", "127.0.0.1", "--port", "0", "--admin-port", "0"] if free_ports else []
+        child = self.start_service(name, ["edge", *ports, *argv, "--ready-file", str(ready)])
+        deadline = time.monotonic() + timeout_s
+        while not ready.exists():
+            if child.exited or time.monotonic() > deadline:
+                self.stop(child, grace_s=5.0)
+                raise StackError(
+                    f"{name} did not get ready (exit {child.proc.returncode}); last log lines "
+                    f"({child.log_path}):\n{child.log_tail()}"
+                )
+            time.sleep(0.05)
+        return child, dict(json.loads(ready.read_text()))

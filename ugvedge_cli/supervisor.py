@@ -1,6 +1,6 @@
-"""A small process supervisor for `ugvedge up`: children in their own process groups, logs to
-files, clean shutdown (SIGTERM to each group in reverse start order, SIGKILL after a grace), so
-Ctrl-C leaves no orphans and no ports held."""
+"""A small process supervisor (the base of ``ugvedge_cli.stack.Launcher``): children in their own
+process groups, logs to files, clean shutdown (SIGTERM to each group in reverse start order,
+SIGKILL after a grace), so Ctrl-C leaves no orphans and no ports held."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen
     log_path: Path
+    stopped: bool = False  # ended by ``stop``/``kill``: its exit is no failure
 
     @property
     def exited(self) -> bool:
@@ -67,15 +68,19 @@ class Supervisor:
         raise KeyError(name)
 
     def failed(self, allowed_exit: set[str] | None = None) -> list[Child]:
-        """Children that exited, except those in ``allowed_exit`` that exited with 0."""
+        """Children that exited, except those stopped here and those in ``allowed_exit`` that
+        exited with 0."""
         allowed = allowed_exit or set()
         return [
             c
             for c in self.children
-            if c.exited and not (c.name in allowed and c.proc.returncode == 0)
+            if c.exited
+            and not c.stopped
+            and not (c.name in allowed and c.proc.returncode == 0)
         ]
 
     def stop(self, child: Child, grace_s: float) -> int | None:
+        child.stopped = True
         if child.exited:
             return child.proc.returncode
         _signal_group(child.proc.pid, signal.SIGTERM)
@@ -85,6 +90,12 @@ class Supervisor:
             log.warning("%s did not stop in %.0f s; killing it", child.name, grace_s)
             _signal_group(child.proc.pid, signal.SIGKILL)
             return child.proc.wait(5.0)
+
+    def kill(self, child: Child) -> int | None:
+        """SIGKILL the child's process group (a crash, for fault tests)."""
+        child.stopped = True
+        _signal_group(child.proc.pid, signal.SIGKILL)
+        return child.proc.wait(10)
 
     def stop_all(self, grace_s: float = 10.0) -> None:
         """SIGTERM every child's group (newest first, so UGVs stop before what they use)."""

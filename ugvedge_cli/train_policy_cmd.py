@@ -21,7 +21,9 @@ from typing import Annotated, Any
 
 import typer
 
+from ugvedge.config import Phase1Settings, Phase2Settings
 from ugvedge_cli.common import fail, settings_from, write_json
+from ugvedge_cli.settings_flags import settings_flags
 from ugvedge_cli.train_cmd import _command_line, app
 
 
@@ -39,17 +41,17 @@ def _register(settings: Any, pi: str, src: Path, meta: dict[str, Any]) -> str:
     return str(dst)
 
 
+# a developer switch for the tests (untrained encoders + dev codec, never registered): hidden
+Untrained = Annotated[
+    bool, typer.Option("--untrained", hidden=True, help="developer: untrained encoders, dev codec")
+]
+_NEVER_REGISTERED = "--untrained runs are for tests; they are never registered"
+
+
 def run_phase1(
     ctx: typer.Context,
+    settings: Any,
     *,
-    seed: int,
-    rounds: int,
-    episodes: int,
-    episodes_round0: int,
-    epochs: int,
-    val_episodes: int,
-    preset: str,
-    workers: int,
     run_dir: Path,
     resume: bool,
     register: bool,
@@ -58,22 +60,12 @@ def run_phase1(
 ) -> dict[str, Any]:
     from training.phase1 import Phase1Config, collect_expert_scans, train_phase1
 
-    settings = settings_from(ctx)
+    p = settings.phase1
     try:
-        settings.sim.preset(preset)
+        settings.sim.preset(p.lidar_preset)
     except ValueError as exc:
         fail(str(exc))
-    cfg = Phase1Config(
-        seed=seed,
-        rounds=rounds,
-        episodes_per_round=episodes,
-        episodes_round0=episodes_round0,
-        epochs=epochs,
-        val_episodes=val_episodes,
-        lidar_preset=preset,
-        workers=workers,
-        untrained=untrained,
-    )
+    cfg = Phase1Config.from_settings(p, untrained=untrained)
     t0 = time.perf_counter()
     try:
         if collect_scans:
@@ -85,12 +77,12 @@ def run_phase1(
     best = next(v for v in summary["val"] if v["round"] == summary["best_round"])
     if register:
         if untrained:
-            fail("--untrained runs are for tests; they are never registered")
+            fail(_NEVER_REGISTERED)
         meta = {
             "command": _command_line(),
-            "seed": seed,
+            "seed": p.seed,
             "method": "DAgger from the privileged expert into the PPO policy mean (phase 1)",
-            "lidar_preset": preset,
+            "lidar_preset": p.lidar_preset,
             "rounds": summary["rounds_done"],
             "best_round": summary["best_round"],
             "steps": int(best["samples"]),
@@ -105,18 +97,10 @@ def run_phase1(
 
 
 @app.command("phase1")
+@settings_flags("phase1", Phase1Settings)
 def train_phase1_cmd(
     ctx: typer.Context,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    rounds: Annotated[int, typer.Option("--rounds", min=1, help="DAgger rounds")] = 4,
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="episodes per round")] = 16,
-    episodes_round0: Annotated[
-        int, typer.Option("--episodes-round0", min=1, help="expert-only round 0 episodes")
-    ] = 48,
-    epochs: Annotated[int, typer.Option("--epochs", min=1, help="BC epochs per round")] = 30,
-    val_episodes: Annotated[int, typer.Option("--val-episodes", min=1)] = 12,
-    preset: Annotated[str, typer.Option("--lidar-preset", help="LiDAR preset")] = "light",
-    workers: Annotated[int, typer.Option("--workers", min=1)] = 2,
+    settings_overrides: dict[str, Any],
     run_dir: Annotated[Path, typer.Option("--run-dir")] = Path("runs/phase1"),
     resume: Annotated[bool, typer.Option("--resume", help="continue a killed run")] = False,
     register: Annotated[
@@ -126,23 +110,14 @@ def train_phase1_cmd(
         bool,
         typer.Option("--collect-scans", help="only record round 0's expert scans (no encoder)"),
     ] = False,
-    untrained: Annotated[
-        bool, typer.Option("--untrained", help="tests: untrained encoders, dev codec")
-    ] = False,
+    untrained: Untrained = False,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
     """Phase 1: pi1 and pi2 (SB3 PPO) by DAgger from the privileged expert, k varied, latency
     active. A killed run continues with the same flags plus --resume."""
     out = run_phase1(
         ctx,
-        seed=seed,
-        rounds=rounds,
-        episodes=episodes,
-        episodes_round0=episodes_round0,
-        epochs=epochs,
-        val_episodes=val_episodes,
-        preset=preset,
-        workers=workers,
+        settings_from(ctx, **settings_overrides),
         run_dir=run_dir,
         resume=resume,
         register=register and not collect_scans,
@@ -157,29 +132,18 @@ def train_phase1_cmd(
 
 def run_phase2(
     ctx: typer.Context,
+    settings: Any,
     *,
-    seed: int,
-    steps: int,
-    w6: float,
-    w7: float,
-    preset: str,
-    n_envs: int,
     run_dir: Path,
     resume: bool,
     register: bool,
     pi1: str | None,
     pi2: str | None,
-    eval_every: int,
-    eval_episodes: int,
-    n_steps: int,
-    coherence: int,
     untrained: bool,
-    ppo: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from training.phase2 import Phase2Config, train_phase2
     from ugvedge.artifacts import ArtifactError, ArtifactStore
 
-    settings = settings_from(ctx)
     store = ArtifactStore(settings.paths.models_dir)
     names = settings.edge.policy_artifacts
     try:
@@ -187,44 +151,28 @@ def run_phase2(
         p2 = pi2 or str(store.path(names["pi2"]))
     except ArtifactError as exc:
         fail(f"phase 2 needs pi1/pi2: {exc} (run `ugvedge train phase1` or pass --pi1/--pi2)")
-    cfg = Phase2Config(
-        seed=seed,
-        total_steps=steps,
-        n_envs=n_envs,
-        n_steps=n_steps,
-        batch_size=min(256, n_steps * n_envs),
-        checkpoint_every=max(n_steps * n_envs, 64),
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        lidar_preset=preset,
-        pi1_path=p1,
-        pi2_path=p2,
-        w6=w6,
-        w7=w7,
-        coherence_slots=coherence,
-        untrained=untrained,
-        **(ppo or {}),
-    )
+    p = settings.phase2
+    cfg = Phase2Config.from_settings(p, pi1_path=p1, pi2_path=p2, untrained=untrained)
     try:
         summary = train_phase2(settings, run_dir, cfg, resume=resume)
     except (RuntimeError, ValueError) as exc:
         fail(str(exc))
     if register:
         if untrained:
-            fail("--untrained runs are for tests; they are never registered")
+            fail(_NEVER_REGISTERED)
         best_val = max(
             summary["val"], key=lambda v: (v["success_rate"], v["reward_per_step"]), default=None
         )
         meta = {
             "command": _command_line(),
-            "seed": seed,
+            "seed": p.seed,
             "method": "PPO on KSelect-v0 with pi1*, pi2* frozen (phase 2)",
-            "lidar_preset": preset,
+            "lidar_preset": p.lidar_preset,
             "steps": int(summary["timesteps"]),
             "wall_s": round(float(summary["wall_s"]), 1),
-            "w6": w6,
-            "w7": w7,
-            "coherence_slots": coherence,
+            "w6": p.w6,
+            "w7": p.w7,
+            "coherence_slots": p.coherence_slots,
             "ppo": {
                 k: getattr(cfg, k)
                 for k in ("head", "gamma", "gae_lambda", "ent_coef", "n_epochs", "n_steps")
@@ -237,67 +185,29 @@ def run_phase2(
 
 
 @app.command("phase2")
+@settings_flags("phase2", Phase2Settings)
 def train_phase2_cmd(
     ctx: typer.Context,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    steps: Annotated[int, typer.Option("--steps", min=1, help="PPO timesteps (slots)")] = 40_000,
-    w6: Annotated[float, typer.Option("--w6", min=0.0)] = 0.8,
-    w7: Annotated[float, typer.Option("--w7", min=0.0)] = 0.2,
-    preset: Annotated[str, typer.Option("--lidar-preset")] = "light",
-    n_envs: Annotated[int, typer.Option("--envs", min=1, help="SubprocVecEnv workers")] = 2,
-    n_steps: Annotated[int, typer.Option("--n-steps", min=8, help="PPO rollout per env")] = 512,
-    eval_every: Annotated[int, typer.Option("--eval-every", min=0)] = 8192,
-    eval_episodes: Annotated[int, typer.Option("--eval-episodes", min=1)] = 6,
-    coherence: Annotated[
-        int, typer.Option("--coherence-slots", min=1, help="hold g for N slots (1 = DESIGN.md)")
-    ] = 1,
+    settings_overrides: dict[str, Any],
     pi1: Annotated[str | None, typer.Option("--pi1", help="pi1 zip (default: registered)")] = None,
     pi2: Annotated[str | None, typer.Option("--pi2", help="pi2 zip (default: registered)")] = None,
     run_dir: Annotated[Path, typer.Option("--run-dir")] = Path("runs/phase2"),
     resume: Annotated[bool, typer.Option("--resume")] = False,
     register: Annotated[bool, typer.Option("--register/--no-register")] = True,
-    untrained: Annotated[bool, typer.Option("--untrained", help="tests only")] = False,
-    gamma: Annotated[float, typer.Option("--gamma", min=0.0, max=1.0)] = 0.9,
-    gae_lambda: Annotated[float, typer.Option("--gae-lambda", min=0.0, max=1.0)] = 0.9,
-    ent_coef: Annotated[float, typer.Option("--ent-coef", min=0.0)] = 0.001,
-    n_epochs: Annotated[int, typer.Option("--n-epochs", min=1)] = 10,
-    head: Annotated[
-        str, typer.Option("--head", help="smooth (ugvedge.k_policy) or mlp (SB3's MlpPolicy)")
-    ] = "smooth",
-    shaping: Annotated[
-        bool,
-        typer.Option("--shaping/--no-shaping", help="potential-based shaping of r3's w6 term"),
-    ] = True,
+    untrained: Untrained = False,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
     """Phase 2: pi3 (SB3 PPO, MultiDiscrete [127, 127]) with pi1*, pi2* frozen; r3 with w6, w7.
     A killed run continues with the same flags plus --resume."""
     out = run_phase2(
         ctx,
-        seed=seed,
-        steps=steps,
-        w6=w6,
-        w7=w7,
-        preset=preset,
-        n_envs=n_envs,
+        settings_from(ctx, **settings_overrides),
         run_dir=run_dir,
         resume=resume,
         register=register,
         pi1=pi1,
         pi2=pi2,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        n_steps=n_steps,
-        coherence=coherence,
         untrained=untrained,
-        ppo={
-            "gamma": gamma,
-            "gae_lambda": gae_lambda,
-            "ent_coef": ent_coef,
-            "n_epochs": n_epochs,
-            "head": head,
-            "shaping": shaping,
-        },
     )
     typer.echo(f"phase2: {out['timesteps']} steps, {out['episodes']} episodes", err=True)
     write_json(out, json_path)
@@ -306,27 +216,33 @@ def train_phase2_cmd(
 @app.command("all")
 def train_all_cmd(
     ctx: typer.Context,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    steps: Annotated[int, typer.Option("--steps", min=1, help="phase 2 PPO timesteps")] = 40_000,
-    w6: Annotated[float, typer.Option("--w6")] = 0.8,
-    w7: Annotated[float, typer.Option("--w7")] = 0.2,
-    preset: Annotated[str, typer.Option("--lidar-preset")] = "light",
-    workers: Annotated[int, typer.Option("--workers", min=1)] = 2,
+    seed: Annotated[int | None, typer.Option("--seed", help="phase1.seed and phase2.seed")] = None,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, help="phase 2 PPO timesteps (phase2.steps)")
+    ] = None,
+    w6: Annotated[float | None, typer.Option("--w6", help="phase2.w6")] = None,
+    w7: Annotated[float | None, typer.Option("--w7", help="phase2.w7")] = None,
+    preset: Annotated[
+        str | None, typer.Option("--lidar-preset", help="phase1/phase2.lidar_preset")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option("--workers", min=1, help="phase1.workers and phase2.envs")
+    ] = None,
     runs: Annotated[Path, typer.Option("--runs-dir")] = Path("runs"),
     resume: Annotated[bool, typer.Option("--resume")] = False,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
-    """Phase 1 then phase 2 with one seed; both registered in models/."""
+    """Phase 1 then phase 2 with one seed (settings.phase1, settings.phase2); both registered
+    in models/."""
+    settings = settings_from(
+        ctx,
+        phase1={"seed": seed, "lidar_preset": preset, "workers": workers},
+        phase2={"seed": seed, "steps": steps, "w6": w6, "w7": w7, "lidar_preset": preset,
+                "envs": workers},
+    )  # fmt: skip
     p1 = run_phase1(
         ctx,
-        seed=seed,
-        rounds=4,
-        episodes=16,
-        episodes_round0=48,
-        epochs=30,
-        val_episodes=12,
-        preset=preset,
-        workers=workers,
+        settings,
         run_dir=runs / "phase1",
         resume=resume,
         register=True,
@@ -335,114 +251,18 @@ def train_all_cmd(
     )
     p2 = run_phase2(
         ctx,
-        seed=seed,
-        steps=steps,
-        w6=w6,
-        w7=w7,
-        preset=preset,
-        n_envs=workers,
+        settings,
         run_dir=runs / "phase2",
         resume=resume,
         register=True,
         pi1=None,
         pi2=None,
-        eval_every=8192,
-        eval_episodes=6,
-        n_steps=512,
-        coherence=1,
         untrained=False,
     )
     write_json({"phase1": p1, "phase2": p2}, json_path)
 
 
 # --------------------------------------------------------------------------- phase 1 by PPO
-def _cli_type(annotation: Any) -> tuple[Any, Any, str]:
-    """(click-facing type, parser of the flag's value, help suffix) of a settings field's type.
-
-    Scalars map to themselves; a Literal to a string that the settings model validates; an
-    optional X to X (None stays reachable through --set); a tuple to a comma-separated list."""
-    import types
-    import typing
-
-    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
-    if annotation in (int, float, str, bool):
-        return annotation, lambda v: v, ""
-    if origin is typing.Literal:
-        return str, lambda v: v, f" (one of: {', '.join(map(str, args))})"
-    if origin in (typing.Union, types.UnionType) and type(None) in args:
-        inner = [a for a in args if a is not type(None)]
-        if len(inner) == 1:
-            return _cli_type(inner[0])
-    if origin is tuple and args:
-        elem = args[0]
-        return (
-            str,
-            lambda v: [elem(x.strip()) for x in str(v).split(",") if x.strip()],
-            " (comma-separated)",
-        )
-    raise TypeError(f"no command-line form for a settings field of type {annotation!r}")
-
-
-def settings_flags(
-    section: str,
-    model: Any,
-    *,
-    only: tuple[str, ...] | None = None,
-    exclude: tuple[str, ...] = (),
-) -> Any:
-    """Decorator: one flag per field of the settings section ``model`` (``--field-name``), its
-    help and default taken from the field, so a default lives only in ugvedge/config.py. The
-    command receives the set flags as ``settings_overrides`` ({section: {field: value}}) for
-    ``settings_from``; an unset flag (None) keeps the configured value."""
-    import functools
-    import inspect
-
-    def deco(fn: Any) -> Any:
-        own = list(inspect.signature(fn, eval_str=True).parameters.values())
-        generated: list[inspect.Parameter] = []
-        parsers: dict[str, Any] = {}
-        for name, f in model.model_fields.items():
-            if (only is not None and name not in only) or name in exclude:
-                continue
-            typ, parse, extra = _cli_type(f.annotation)
-            default = f.default
-            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-            opt = typer.Option(
-                "--" + name.replace("_", "-"),
-                help=f"{f.description or name}{extra}; setting {section}.{name}, default {shown}",
-                show_default=False,
-            )
-            generated.append(
-                inspect.Parameter(
-                    name,
-                    inspect.Parameter.KEYWORD_ONLY,
-                    default=None,
-                    annotation=Annotated[typ | None, opt],
-                )
-            )
-            parsers[name] = parse
-
-        @functools.wraps(fn)
-        def wrapper(ctx: typer.Context, **kw: Any) -> Any:
-            vals = {n: parsers[n](kw[n]) for n in parsers if kw.get(n) is not None}
-            for n in parsers:
-                kw.pop(n, None)
-            return fn(ctx, settings_overrides={section: vals}, **kw)
-
-        rest = [
-            p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
-            for p in own[1:]
-            if p.name != "settings_overrides"
-        ]
-        params = [own[0], *generated, *rest]
-        wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
-        wrapper.__annotations__ = {p.name: p.annotation for p in params}
-        del wrapper.__wrapped__  # typer reads __signature__, not fn's own
-        return wrapper
-
-    return deco
-
-
 _VAL_FIELDS = ("val_episodes", "val_strategies", "val_workers")
 
 
@@ -483,9 +303,7 @@ def train_phase1_ppo_cmd(
         Path | None,
         typer.Option("--run-dir", help="default: <runs_dir>/phase1_ppo_<init>_s<seed>"),
     ] = None,
-    untrained: Annotated[
-        bool, typer.Option("--untrained", help="tests: untrained encoders, dev codec")
-    ] = False,
+    untrained: Untrained = False,
     json_path: Annotated[str | None, typer.Option("--json", help="summary JSON")] = None,
 ) -> None:
     """Phase 1 by PPO: pi1 and pi2 learn in the same episodes (Algorithm 1), warm-started from
@@ -565,7 +383,7 @@ def validate_phase1_ppo_cmd(
     force: Annotated[
         bool, typer.Option("--force", help="--promote even if the baseline validates better")
     ] = False,
-    untrained: Annotated[bool, typer.Option("--untrained", help="tests only")] = False,
+    untrained: Untrained = False,
     json_path: Annotated[str | None, typer.Option("--json", help="validation JSON")] = None,
 ) -> None:
     """Validate the registered pi1/pi2 (the DAgger students) and each run's final PPO pi1/pi2
@@ -581,7 +399,7 @@ def validate_phase1_ppo_cmd(
     if promote and len(run_dirs) != 1:
         fail("--promote takes exactly one --run-dir")
     if promote and untrained:
-        fail("--untrained runs are for tests; they are never registered")
+        fail(_NEVER_REGISTERED)
     base = (
         {"pi1": str(baseline_pi1), "pi2": str(baseline_pi2)}
         if baseline_pi1 and baseline_pi2

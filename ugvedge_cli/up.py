@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import signal
-import sys
 import time
 import urllib.error
 import urllib.request
@@ -21,39 +20,27 @@ from typing import Any
 
 import typer
 
+from ugvedge_cli import stack
 from ugvedge_cli.common import fail, settings_from, write_json
 from ugvedge_cli.stack import (
+    Launcher,
+    StackError,
     StackOptions,
+    global_options,
     missing_artifacts,
     prepare_stand_in_models,
     service_commands,
 )
-from ugvedge_cli.supervisor import Supervisor
 
 log = logging.getLogger("ugvedge.up")
+# the stack launcher's helpers under the names bench/slot.py imports from here
+ugvedge_argv, _flatten, _merge = stack.ugvedge_argv, stack.flatten_settings, stack.merge_settings
 
 STAND_IN_BANNER = (
     "STAND-IN RUN: {names} are NOT trained artifacts (untrained PPO / synthetic codec bases / "
     "untrained encoders). The commands they produce mean nothing; success rates of this run say "
     "nothing about ugvedge. Use it to exercise the processes only."
 )
-
-
-def ugvedge_argv() -> list[str]:
-    """How to start the `ugvedge` console script of this very environment."""
-    exe = Path(sys.executable).with_name("ugvedge")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ugvedge_cli.main"]
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> list[str]:
-    out: list[str] = []
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out += _flatten(v, key + ".")
-        else:
-            out.append(f"{key}={v if isinstance(v, str) else json.dumps(v)}")
-    return out
 
 
 def up(
@@ -143,26 +130,24 @@ def up(
         cmds = service_commands(opts)
     except ValueError as exc:
         fail(str(exc))
-    globals_: list[str] = []
     level = ctx.find_root().params.get("log_level")
-    if level and str(level).upper() != "INFO":
-        globals_ += ["--log-level", str(level)]
-    if root_obj.get("config_file"):
-        globals_ += ["--config", str(root_obj["config_file"])]
-    for item in _flatten(_merge(overrides, extra)):
-        globals_ += ["--set", item]
-    prog = ugvedge_argv()
+    globals_ = global_options(
+        overrides,
+        extra,
+        log_level=str(level) if level and str(level).upper() != "INFO" else None,
+        config_file=root_obj.get("config_file"),
+    )
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    sup = Supervisor(run_dir / "logs")
+    sup = Launcher(s, run_dir / "logs", globals_=globals_)
     prev_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     t0 = time.time()
     result: dict[str, Any] | None = None
     try:
-        _start_servers(sup, prog, globals_, cmds, s, pairs, timeout_s or 180.0)
+        _start_servers(sup, cmds, timeout_s or 180.0)
         for name, argv in cmds.items():
             if name.startswith("ugv-"):
-                sup.start(name, [*prog, *globals_, *argv])
+                sup.start_service(name, argv)
         fronts = {n for n in cmds if n.startswith("ugv-front")}
         episodes_seen = _follow(sup, s, fronts, episodes, t0, timeout_s)
         result = _summary(s, opts, episodes_seen, stand_ins, run_dir, time.time() - t0)
@@ -177,7 +162,9 @@ def up(
             )
             while not sup.failed(allowed_exit=fronts):
                 time.sleep(0.5)
-            _child_failed(sup, fronts)
+            sup.check_children(fronts)
+    except StackError as exc:
+        fail(str(exc))
     except KeyboardInterrupt:
         typer.echo("\nstopping the stack ...", err=True)
         if result is None:
@@ -195,44 +182,13 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def _start_servers(sup, prog, globals_, cmds, s, pairs: int, timeout_s: float) -> None:
-    from ugvedge_cli.health_cmd import check
-
+def _start_servers(sup: Launcher, cmds: dict[str, list[str]], timeout_s: float) -> None:
     servers = [n for n in cmds if not n.startswith("ugv-")]
     for name in servers:
-        sup.start(name, [*prog, *globals_, *cmds[name]])
-    probes = [("edge", 0), ("proxy", 0)] + [("world", i) for i in range(pairs)]
-    pending = set(probes)
-    deadline = time.monotonic() + timeout_s
+        sup.start_service(name, cmds[name])
     typer.echo(f"starting {', '.join(servers)} ... (waiting for health)", err=True)
-    while pending:
-        _child_failed(sup, set())
-        for probe in sorted(pending):
-            ok, _why = check(probe[0], s, pair=probe[1], timeout_s=1.0)
-            if ok:
-                pending.discard(probe)
-        if time.monotonic() > deadline:
-            fail(f"services not healthy after {timeout_s:.0f} s: {sorted(pending)}")
-        if pending:
-            time.sleep(0.3)
+    sup.wait_healthy(servers, timeout_s=timeout_s)
     typer.echo("world, edge and proxy healthy; starting the UGV clients", err=True)
-
-
-def _child_failed(sup: Supervisor, allowed: set[str]) -> None:
-    bad = sup.failed(allowed_exit=allowed)
-    if bad:
-        c = bad[0]
-        fail(
-            f"{c.name} exited with code {c.proc.returncode}; last log lines "
-            f"({c.log_path}):\n{c.log_tail()}"
-        )
 
 
 def _get_json(url: str, timeout_s: float = 5.0) -> Any:
@@ -265,7 +221,7 @@ def _follow(sup, s, fronts: set[str], total: int, t0: float, timeout_s: float) -
                 bar.console.print(_episode_line(len(seen), total, e))
                 bar.update(task, completed=len(seen))
             done = all(sup.get(n).exited for n in fronts)
-            _child_failed(sup, fronts)
+            sup.check_children(fronts)
             if done and len(seen) >= total:
                 break
             if done:  # fronts exited: wait for the store flush to show the last episodes

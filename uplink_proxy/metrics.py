@@ -79,6 +79,21 @@ class ProxyMetrics:
         self.streams_open = Gauge(
             "ugvedge_proxy_streams_open", "Control streams currently proxied", registry=r
         )
+        # routing over edge replicas (uplink_proxy/router.py)
+        self.replica_healthy = Gauge(
+            "ugvedge_proxy_replica_healthy",
+            "Edge replica health as the proxy's probes see it: 1 = pairs are placed on it, "
+            "0 = out of the healthy set",
+            ["replica"],
+            registry=r,
+        )
+        self.replica_evicted_calls = Counter(
+            "ugvedge_proxy_replica_evicted_calls",
+            "Open calls (Control streams, Join/ReportEpisode in flight) the proxy ended because "
+            "their edge replica left the healthy set or the replica list",
+            ["replica"],
+            registry=r,
+        )
         self._http: WSGIServer | None = None
         self._thread: threading.Thread | None = None
 

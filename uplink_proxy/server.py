@@ -1,12 +1,13 @@
-"""The proxy process: a grpc.aio server (EdgeOffload + health + reflection) in front of the edge,
-plus its Prometheus metrics on an HTTP port. Nothing gRPC is created at import time.
+"""The proxy process: a grpc.aio server (EdgeOffload + health + reflection) in front of the edge
+replicas (``router``: which replica serves each pair), plus its Prometheus metrics on an HTTP
+port. Nothing gRPC is created at import time.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import grpc
@@ -15,10 +16,12 @@ from grpc_reflection.v1alpha import reflection
 
 from ugvedge.config import Settings
 from ugvedge.lenient_rpc import add_edge_offload
-from ugvedge.tls import add_port, aio_channel
-from ugvedge.v1 import edge_pb2, edge_pb2_grpc
+from ugvedge.rpc_options import channel_options, server_options
+from ugvedge.tls import add_port
+from ugvedge.v1 import edge_pb2
 from uplink_proxy.link import Admission, UplinkModel
 from uplink_proxy.metrics import ProxyMetrics
+from uplink_proxy.router import ReplicaRouter
 from uplink_proxy.servicer import EdgeOffloadProxy, ForwardRecord
 
 log = logging.getLogger(__name__)
@@ -27,50 +30,22 @@ SERVICE_NAME = edge_pb2.DESCRIPTOR.services_by_name["EdgeOffload"].full_name
 HEALTH_SERVICE_NAME = health_pb2.DESCRIPTOR.services_by_name["Health"].full_name
 
 
-def server_options(settings: Settings) -> list[tuple[str, int]]:
-    """Message limits and keepalive as the edge uses them; a taken port fails loudly."""
-    s = settings.service
-    keepalive_ms = int(s.keepalive_time_s * 1000)
-    return [
-        ("grpc.max_receive_message_length", s.max_message_bytes),
-        ("grpc.max_send_message_length", s.max_message_bytes),
-        ("grpc.keepalive_time_ms", keepalive_ms),
-        ("grpc.keepalive_timeout_ms", int(s.keepalive_timeout_s * 1000)),
-        ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.http2.min_ping_interval_without_data_ms", max(1000, keepalive_ms // 2)),
-        ("grpc.http2.max_pings_without_data", 0),
-        ("grpc.so_reuseport", 0),
-    ]
-
-
-def upstream_options(settings: Settings) -> list[tuple[str, int]]:
-    s = settings.service
-    return [
-        ("grpc.max_receive_message_length", s.max_message_bytes),
-        ("grpc.max_send_message_length", s.max_message_bytes),
-        ("grpc.keepalive_time_ms", int(s.keepalive_time_s * 1000)),
-        ("grpc.keepalive_timeout_ms", int(s.keepalive_timeout_s * 1000)),
-        ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.http2.max_pings_without_data", 0),
-    ]
-
-
 @dataclass
 class RunningProxy:
     server: grpc.aio.Server
-    upstream: grpc.aio.Channel
+    router: ReplicaRouter  # the edge replicas and their channels
     health: health.aio.HealthServicer
     metrics: ProxyMetrics
     servicer: EdgeOffloadProxy
     port: int
     metrics_port: int | None
-    upstream_target: str
+    upstream_target: str  # the edge replicas' targets, comma-separated
 
     async def stop(self, grace_s: float = 1.0) -> None:
         """Health NOT_SERVING, let open streams finish for ``grace_s``, then close everything."""
         await self.health.enter_graceful_shutdown()
         await self.server.stop(grace_s)
-        await self.upstream.close()
+        await self.router.close()
         self.metrics.close()
 
 
@@ -80,20 +55,24 @@ async def start_proxy_server(
     host: str | None = None,
     port: int | None = None,
     upstream_target: str | None = None,
+    upstream_targets: Sequence[str] | None = None,
     metrics_host: str | None = None,
     metrics_port: int | None = None,
     serve_metrics: bool = True,
     on_forward: Callable[[ForwardRecord], None] | None = None,
     on_drop: Callable[[Admission], None] | None = None,
 ) -> RunningProxy:
-    """Start the proxy. Defaults come from ``settings.service`` (host, proxy_port, edge_host:
-    edge_port, proxy_metrics_port); ports may be 0 (any free port, the bound one is returned).
-    OSError if a port cannot be bound."""
+    """Start the proxy. Defaults come from ``settings.service`` (host, proxy_port, the edge
+    replicas: edge_targets_file, edge_targets or edge_host:edge_port, proxy_metrics_port);
+    ``upstream_targets`` (or the one ``upstream_target``) replaces the replica list. Ports may
+    be 0 (any free port, the bound one is returned). OSError if a port cannot be bound,
+    ValueError for a replica list that cannot be read."""
     s = settings.service
     host = s.host if host is None else host
     port = s.proxy_port if port is None else port
-    target = upstream_target or f"{s.edge_host}:{s.edge_port}"
+    targets = upstream_targets or ([upstream_target] if upstream_target else None)
     metrics = ProxyMetrics()
+    router = ReplicaRouter(settings, targets, options=channel_options(settings), metrics=metrics)
     bound_metrics: int | None = None
     if serve_metrics:
         mport = s.proxy_metrics_port if metrics_port is None else metrics_port
@@ -102,9 +81,10 @@ async def start_proxy_server(
         except OSError as exc:
             raise OSError(f"cannot bind the proxy metrics port {host}:{mport}: {exc}") from exc
 
-    upstream = aio_channel(target, settings, upstream_options(settings))
+    await router.start()  # the first health probes: routing starts from the replicas' state
+    target = ",".join(router.targets)
     servicer = EdgeOffloadProxy(
-        edge_pb2_grpc.EdgeOffloadStub(upstream),
+        router,
         UplinkModel(settings.channel, max_hold_s=s.proxy_max_hold_s),
         metrics,
         spin_s=s.proxy_spin_s,
@@ -121,7 +101,7 @@ async def start_proxy_server(
     )
 
     async def _cleanup() -> None:
-        await upstream.close()
+        await router.close()
         metrics.close()
 
     address = f"{host}:{port}"
@@ -145,7 +125,7 @@ async def start_proxy_server(
     )  # fmt: skip
     return RunningProxy(
         server=server,
-        upstream=upstream,
+        router=router,
         health=health_servicer,
         metrics=metrics,
         servicer=servicer,

@@ -1,7 +1,11 @@
 """The EdgeOffload servicer of the proxy: the emulated wireless uplink in front of the edge.
 
-Join and ReportEpisode are forwarded as they are; an upstream error comes back to the client with
-the upstream's status code and details unchanged.
+Every call goes to the edge replica its pair is placed on (``uplink_proxy/router.py``): Join and
+ReportEpisode by the request's ``pair_id``, a Control stream by its binding's pair, so both UGVs
+of a pair reach one replica. Join and ReportEpisode are forwarded as they are; an upstream error
+comes back to the client with the upstream's status code and details unchanged. A call whose
+replica leaves the healthy set while it is open is ended with UNAVAILABLE ("proxy: edge replica
+... is unhealthy"): the UGV fails safe and joins again, on a healthy replica.
 
 Each Control stream opens one upstream Control stream and runs three tasks:
 - ``_read_uplink``: takes a frame off the client stream, notes its arrival time, asks the
@@ -38,6 +42,7 @@ from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.hold import hold_until, now
 from uplink_proxy.link import Admission, UplinkModel
 from uplink_proxy.metrics import ProxyMetrics
+from uplink_proxy.router import ReplicaRouter
 
 log = logging.getLogger(__name__)
 
@@ -99,11 +104,12 @@ def forwardable_metadata(metadata: Metadata | None) -> tuple[tuple[str, str | by
 
 
 class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
-    """Forwards EdgeOffload to ``stub`` through the emulated uplink."""
+    """Forwards EdgeOffload to the replica ``router`` places each pair on, through the emulated
+    uplink."""
 
     def __init__(
         self,
-        stub: edge_pb2_grpc.EdgeOffloadStub,
+        router: ReplicaRouter,
         model: UplinkModel,
         metrics: ProxyMetrics,
         *,
@@ -112,7 +118,7 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
         on_forward: Callable[[ForwardRecord], None] | None = None,
         on_drop: Callable[[Admission], None] | None = None,
     ) -> None:
-        self.stub = stub
+        self.router = router
         self.model = model
         self.metrics = metrics
         self.spin_s = float(spin_s)
@@ -122,23 +128,32 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
 
     # -- unary pass-through ------------------------------------------------------------------
     async def Join(self, request: edge_pb2.JoinRequest, context: grpc.aio.ServicerContext):  # noqa: N802
-        return await self._unary(self.stub.Join, request, context)
+        return await self._unary("Join", request, context)
 
     async def ReportEpisode(  # noqa: N802
         self, request: edge_pb2.EpisodeReport, context: grpc.aio.ServicerContext
     ):
-        return await self._unary(self.stub.ReportEpisode, request, context)
+        return await self._unary("ReportEpisode", request, context)
 
-    async def _unary(self, method: Any, request: Any, context: grpc.aio.ServicerContext) -> Any:
+    async def _unary(self, method: str, request: Any, context: grpc.aio.ServicerContext) -> Any:
         if isinstance(request, Undecodable):  # not forwarded: the proxy answers it itself
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"proxy: {request.message}")
-        try:
-            return await method(request, **_call_kwargs(context))
-        except grpc.aio.AioRpcError as exc:
-            log.debug("upstream %s -> %s: %s", type(request).__name__, exc.code(), exc.details())
-            await context.abort(
-                exc.code(), exc.details() or "", forwardable_metadata(exc.trailing_metadata())
-            )
+        replica = self.router.route(request.pair_id)
+        call = getattr(replica.stub, method)(request, **_call_kwargs(context))
+        with self.router.track(replica, request.pair_id, lambda _why: call.cancel()) as routed:
+            try:
+                return await call
+            except asyncio.CancelledError:
+                if routed.ended is None:
+                    raise  # the client's own cancel
+            except grpc.aio.AioRpcError as exc:
+                log.debug("upstream %s -> %s: %s", type(request).__name__, exc.code(),
+                          exc.details())  # fmt: skip
+                await context.abort(
+                    exc.code(), exc.details() or "", forwardable_metadata(exc.trailing_metadata())
+                )
+        # the router cancelled the upstream call: its replica left the healthy set
+        await context.abort(grpc.StatusCode.UNAVAILABLE, f"proxy: {routed.ended}; try again")
 
     # -- the uplink ---------------------------------------------------------------------------
     async def Control(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:  # noqa: N802
@@ -147,7 +162,8 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
         except FrameError as exc:
             self.metrics.frames_invalid.inc()
             await context.abort(grpc.StatusCode[exc.code], f"proxy: {exc.message}")
-        call = self.stub.Control(**_call_kwargs(context))
+        replica = self.router.route(binding.pair_id)
+        call = replica.stub.Control(**_call_kwargs(context))
         # Bounded: a client that stops reading downlinks back-pressures the upstream stream.
         outbound: asyncio.Queue[Any] = asyncio.Queue(maxsize=self.max_queued_frames)
         held: asyncio.Queue[Any] = asyncio.Queue()
@@ -160,17 +176,29 @@ class EdgeOffloadProxy(edge_pb2_grpc.EdgeOffloadServicer):
                 ("downlink", self._read_downlink(call, outbound)),
             )
         ]
+
+        def evict(why: str) -> None:
+            """The replica left the healthy set: this stream ends now with UNAVAILABLE. The
+            stream's tasks stop first (so nothing else is queued), downlinks not yet written
+            are dropped (the UGV fails safe anyway), and the end goes in their place."""
+            for t in tasks:
+                t.cancel()
+            while not outbound.empty():
+                outbound.get_nowait()
+            outbound.put_nowait(_End(grpc.StatusCode.UNAVAILABLE, f"proxy: {why}; join again"))
+
         self.metrics.streams_open.inc()
         try:
-            while True:
-                item = await outbound.get()
-                if isinstance(item, edge_pb2.Downlink):
-                    await context.write(item)
-                    continue
-                assert isinstance(item, _End)
-                if item.code is not None:
-                    await context.abort(item.code, item.details, item.trailing)
-                return
+            with self.router.track(replica, binding.pair_id, evict):
+                while True:
+                    item = await outbound.get()
+                    if isinstance(item, edge_pb2.Downlink):
+                        await context.write(item)
+                        continue
+                    assert isinstance(item, _End)
+                    if item.code is not None:
+                        await context.abort(item.code, item.details, item.trailing)
+                    return
         finally:
             self.metrics.streams_open.dec()
             for t in tasks:

@@ -16,6 +16,7 @@ import grpc
 
 from ugvedge.config import Settings
 from ugvedge.frames import StreamBinding
+from ugvedge.rpc_options import message_options
 from ugvedge.v1 import edge_pb2, edge_pb2_grpc
 from uplink_proxy.hold import now
 
@@ -61,13 +62,7 @@ async def start_sink(
     settings: Settings, sink: RecordingSink, host: str = "127.0.0.1", port: int = 0
 ) -> tuple[grpc.aio.Server, int]:
     """Serve ``sink`` on ``host:port`` (0 = free port); returns the server and its port."""
-    s = settings.service
-    server = grpc.aio.server(
-        options=[
-            ("grpc.max_receive_message_length", s.max_message_bytes),
-            ("grpc.max_send_message_length", s.max_message_bytes),
-        ]
-    )
+    server = grpc.aio.server(options=message_options(settings.service.max_message_bytes))
     edge_pb2_grpc.add_EdgeOffloadServicer_to_server(sink, server)
     bound = server.add_insecure_port(f"{host}:{port}")
     if bound == 0:

@@ -1,5 +1,6 @@
 """docker/compose.yaml is a valid compose file and runs exactly the commands `ugvedge up` runs;
-its `fleet` profile runs two edge replicas on one PostgreSQL store with the same commands."""
+its `fleet` profile runs two edge replicas on one PostgreSQL store, one proxy routing pairs over
+both, with the same commands."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import yaml
 
 from ugvedge.config import Settings
 from ugvedge_cli.stack import HEALTH_CHECKED, SERVICES, StackOptions, service_commands
+from uplink_proxy.router import configured_targets
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "docker" / "compose.yaml"
@@ -91,11 +93,13 @@ def test_dockerfile_one_image_cpu_torch_first_non_root() -> None:
     assert 'ENTRYPOINT ["ugvedge"]' in lines
 
 
-def test_fleet_profile_two_edges_share_postgresql(compose: dict) -> None:
+def test_fleet_profile_two_edges_share_postgresql(
+    compose: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
     services = compose["services"]
     fleet = {n: s for n, s in services.items() if s.get("profiles") == ["fleet"]}
     assert set(fleet) == {
-        "postgres", "edge-a", "edge-b", "proxy-a", "proxy-b", "world-a", "world-b",
+        "postgres", "edge-a", "edge-b", "proxy-fleet", "world-a", "world-b",
         "ugv-front-a", "ugv-rear-a", "ugv-front-b", "ugv-rear-b",
     }  # fmt: skip
     assert set(fleet) | set(default_services(compose)) == set(services)
@@ -113,12 +117,23 @@ def test_fleet_profile_two_edges_share_postgresql(compose: dict) -> None:
         assert edge["healthcheck"]["test"] == ["CMD", "ugvedge", "health", "edge"]
         published |= set(edge["ports"])
     assert published == {"8001:8000", "8002:8000"}
-    # each pair reaches its own edge through its own proxy, with `ugvedge up --pairs 2`'s
-    # commands (seeds split between the pairs), each world in its own container (index 0)
+    # one proxy routes both pairs over both edges (their gRPC port inside the network)
     up = service_commands(StackOptions(pairs=2, episodes=10))
+    proxy = fleet["proxy-fleet"]
+    assert proxy["command"] == up["proxy"]
+    healthy = {"condition": "service_healthy"}
+    assert proxy["depends_on"] == {"edge-a": healthy, "edge-b": healthy}
+    env = proxy["environment"]
+    for k in list(os.environ):
+        if k.startswith("UGVEDGE_"):
+            monkeypatch.delenv(k)
+    for k, v in env.items():
+        monkeypatch.setenv(k, str(v))
+    port = Settings().service.edge_port
+    assert configured_targets(Settings()) == [f"edge-a:{port}", f"edge-b:{port}"]
+    # both pairs through it, with `ugvedge up --pairs 2`'s commands (seeds split between the
+    # pairs), each world in its own container (index 0)
     for x, i in (("a", 0), ("b", 1)):
-        assert fleet[f"proxy-{x}"]["environment"]["UGVEDGE_SERVICE__EDGE_HOST"] == f"edge-{x}"
-        assert fleet[f"proxy-{x}"]["command"] == up["proxy"]
         assert fleet[f"world-{x}"]["command"] == ["world", "--pair", "0", "--no-shm"]
         for role in ("front", "rear"):
             ugv = fleet[f"ugv-{role}-{x}"]
@@ -127,7 +142,7 @@ def test_fleet_profile_two_edges_share_postgresql(compose: dict) -> None:
             assert ugv["command"] == [*cmd, "--pair-id", f"fleet-{x}"]
             assert ugv["environment"] == {
                 "UGVEDGE_SERVICE__WORLD_HOST": f"world-{x}",
-                "UGVEDGE_SERVICE__PROXY_HOST": f"proxy-{x}",
+                "UGVEDGE_SERVICE__PROXY_HOST": "proxy-fleet",
             }
             assert ugv["ipc"] == f"service:world-{x}"
 

@@ -27,6 +27,8 @@ def test_bad_flags_exit_2_with_a_message() -> None:
     for args, needle in [
         (["proxy", "--port", "70000"], "--port"),
         (["proxy", "--edge-port", "0"], "--edge-port"),
+        (["proxy", "--edge-target", "a:1", "--edge-target", "no-port"], "not host:port"),
+        (["proxy", "--edge-targets-file", "/nonexistent/replicas"], "cannot read"),
         (["proxy", "--channel-mode", "nope"], "invalid configuration"),
         (["proxy", "--loss-prob", "1.5"], "invalid configuration"),
         (["bench", "proxy", "--k-values", "0,200"], "--k-values"),

@@ -1,4 +1,5 @@
-"""gRPC's experiments are set before grpc loads, in every process that imports our packages."""
+"""gRPC's experiments are set by the process entry points before grpc loads, and importing the
+packages sets nothing."""
 
 from __future__ import annotations
 
@@ -24,26 +25,30 @@ def _child(code: str, env_extra: dict[str, str] | None = None, on: bool = True) 
     return out.stdout.strip()
 
 
-def test_set_before_grpc_loads_by_any_top_level_package() -> None:
-    for pkg in ("edge_service", "uplink_proxy", "ugv_client", "ugvedge_cli"):
-        code = (
-            f"import {pkg}, os, sys; from ugvedge.grpc_runtime import grpc_runtime_applied; "
-            "print(os.environ['GRPC_EXPERIMENTS'], grpc_runtime_applied())"
-        )
-        assert _child(code) == f"{GRPC_EXPERIMENTS} True", pkg
+def test_importing_a_package_sets_nothing() -> None:
+    for pkg in ("ugvedge", "edge_service", "uplink_proxy", "ugv_client", "simulator", "training"):
+        code = f"import {pkg}, os; print(repr(os.environ.get('GRPC_EXPERIMENTS')))"
+        assert _child(code) == "None", pkg
 
 
-def test_on_by_default_off_when_turned_off() -> None:
-    code = "import edge_service, os; print(repr(os.environ.get('GRPC_EXPERIMENTS')))"
-    assert _child(code) == repr(GRPC_EXPERIMENTS)
-    assert _child(code, on=False) == "None"
-
-
-def test_a_users_setting_wins_and_late_import_is_reported() -> None:
-    code = "import ugvedge, os; print(repr(os.environ['GRPC_EXPERIMENTS']))"
-    assert _child(code, {"GRPC_EXPERIMENTS": ""}) == "''"
-    late = (
-        "import grpc, ugvedge; from ugvedge.grpc_runtime import grpc_runtime_applied; "
-        "print(grpc_runtime_applied())"
+def test_the_command_line_entry_point_sets_it_before_grpc_loads() -> None:
+    code = (
+        "import ugvedge_cli.main, os; from ugvedge.grpc_runtime import grpc_runtime_applied; "
+        "print(os.environ['GRPC_EXPERIMENTS'], grpc_runtime_applied())"
     )
-    assert _child(late) == "False"
+    assert _child(code) == f"{GRPC_EXPERIMENTS} True"
+    off = "import ugvedge_cli.main, os; print(repr(os.environ.get('GRPC_EXPERIMENTS')))"
+    assert _child(off, on=False) == "None"
+
+
+def test_a_users_setting_wins_and_late_configuration_is_reported() -> None:
+    code = (
+        "from ugvedge.grpc_runtime import configure_grpc_runtime as c; import os; "
+        "print(c(), repr(os.environ['GRPC_EXPERIMENTS']))"
+    )
+    assert _child(code, {"GRPC_EXPERIMENTS": ""}) == "True ''"
+    late = (
+        "import grpc; from ugvedge.grpc_runtime import configure_grpc_runtime as c, "
+        "grpc_runtime_applied; print(c(), grpc_runtime_applied())"
+    )
+    assert _child(late) == "False False"

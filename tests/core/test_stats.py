@@ -8,9 +8,14 @@ import numpy as np
 import pytest
 
 from ugvedge.stats import (
+    WILSON_Z,
     bootstrap_mean_ci,
+    hist_quantile,
+    log_hist_quantile,
     mcnemar_exact_p,
     paired_bootstrap_p,
+    quantile,
+    quantiles,
     wilson_interval,
 )
 
@@ -33,10 +38,36 @@ def test_edge_and_simulator_use_the_core_wilson() -> None:
     from edge_service import stats as edge_stats
     from simulator import episodes
 
-    assert episodes.wilson_interval is wilson_interval  # z = 1.96, as before
-    # the edge keeps its exact quantile z (its API figures are unchanged)
-    assert edge_stats.wilson_interval(7, 9) == wilson_interval(7, 9, z=edge_stats.EDGE_WILSON_Z)
-    assert edge_stats.EDGE_WILSON_Z == 1.959963984540054
+    assert episodes.wilson_interval is wilson_interval
+    assert edge_stats.wilson_interval is wilson_interval  # one z everywhere
+    assert WILSON_Z == 1.96
+
+
+def test_sample_quantiles_are_nearest_rank() -> None:
+    x = [0.004, 0.001, 0.003, 0.002]
+    assert quantile(x, 0.5) == 0.002 and quantile(x, 0.51) == 0.003 and quantile(x, 1.0) == 0.004
+    assert quantile(x, 0.0) == 0.001 and quantile([], 0.5) is None
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=1001)
+    for q in (0.01, 0.5, 0.9, 0.99):
+        assert quantile(y, q) == float(np.percentile(y, q * 100, method="inverted_cdf"))
+    assert quantiles(x, (0.5, 0.99, 0.999), scale=1e3) == {"p50": 2.0, "p99": 4.0, "p99.9": 4.0}
+    assert quantiles([], (0.5,)) == {"p50": None}
+    with pytest.raises(ValueError):
+        quantile(x, 50)
+
+
+def test_histogram_quantiles() -> None:
+    h = np.zeros(11, dtype=int)
+    h[[2, 5, 10]] = [1, 2, 1]
+    assert hist_quantile(h, 0.25) == 2 and hist_quantile(h, 0.5) == 5 and hist_quantile(h, 1) == 10
+    assert hist_quantile(np.zeros(5), 0.5) is None
+    edges = np.array([1.0, 10.0, 100.0])
+    lh = np.array([0, 0, 4, 0])  # four samples in 10..100
+    assert log_hist_quantile(lh, edges, 0.5) == pytest.approx(10.0 * 10**0.5)
+    assert log_hist_quantile(np.array([3, 0, 0, 0]), edges, 0.5) == 1.0
+    assert log_hist_quantile(np.array([0, 0, 0, 2]), edges, 0.5) == 100.0
+    assert log_hist_quantile(np.zeros(4), edges, 0.5) is None
 
 
 @pytest.mark.parametrize(

@@ -227,7 +227,46 @@ def test_sim_pair_runs_the_compose_commands(target: tuple[str, list[Obj]]) -> No
     proxy = _container(_pod(objs, "proxy"), "proxy")
     penv = {e["name"]: e.get("value") for e in proxy["env"]}
     assert penv["UGVEDGE_SERVICE__EDGE_HOST"] == "edge" and _find(objs, "edge", "Service")
-    assert _find(objs, "proxy")["spec"]["replicas"] == 1  # docs/SCALING.md: one until routing
+    # one proxy: pair placements are kept per proxy (docs/SCALING.md)
+    assert _find(objs, "proxy")["spec"]["replicas"] == 1
+
+
+def test_the_fleet_proxy_routes_over_every_edge_replica(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """overlays/fleet: the proxy reads its replica list from the ConfigMap edge-replicas,
+    mounted where its settings say, and the list is exactly the StatefulSet's stable names
+    (edge-N.<serviceName>:<edge port>, one per replica) in the order the proxy hashes over."""
+    from uplink_proxy.router import configured_targets, parse_targets
+
+    objs = render(TARGETS["fleet"])
+    pod = _pod(objs, "proxy")
+    proxy = _container(pod, "proxy")
+    s = _settings_from_env(objs, proxy, monkeypatch)
+    assert s.service.edge_targets_file is not None
+    path = Path(s.service.edge_targets_file)
+    (mount,) = [m for m in proxy["volumeMounts"] if path.parent == Path(m["mountPath"])]
+    assert mount.get("readOnly") is True
+    (volume,) = [v for v in pod["spec"]["volumes"] if v["name"] == mount["name"]]
+    cm = _find(objs, volume["configMap"]["name"], "ConfigMap")
+    listed = parse_targets(cm["data"][path.name], "edge-replicas")
+    edge = _find(objs, "edge", "StatefulSet")
+    edge_settings = _settings_from_env(objs, _container(_pod(objs, "edge"), "edge"), monkeypatch)
+    port = edge_settings.service.edge_port
+    service = edge["spec"]["serviceName"]
+    names = [f"edge-{i}.{service}:{port}" for i in range(edge["spec"]["replicas"])]
+    assert listed == names
+    headless = _find(objs, service, "Service")["spec"]
+    assert headless["clusterIP"] == "None" and port in {p["port"] for p in headless["ports"]}
+    listing = tmp_path / path.name  # the mounted file, as the proxy reads it at start
+    listing.write_text(cm["data"][path.name])
+    s.service.edge_targets_file = listing
+    assert configured_targets(s) == names
+    # the dev overlay keeps the one edge behind the Service: no list, nothing probed
+    dev_objs = render(TARGETS["dev"])
+    dev = _settings_from_env(dev_objs, _container(_pod(dev_objs, "proxy"), "proxy"), monkeypatch)
+    assert dev.service.edge_targets_file is None and not dev.service.edge_targets
+    assert configured_targets(dev) == ["edge:50051"]
 
 
 def test_fleet_edges_share_the_in_cluster_postgresql(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -36,45 +36,20 @@ def test_edge_bad_strategy_fails_clearly(tmp_path) -> None:
 
 
 def _serve_once(tmp_path, models_dir) -> str:
-    """Start `ugvedge edge`, check /healthz, SIGTERM it; its combined output."""
-    ready = tmp_path / "ready.json"
-    ready.unlink(missing_ok=True)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "ugvedge_cli.main",
-            "edge",
-            "--port",
-            "0",
-            "--admin-port",
-            "0",
-            "--models-dir",
-            str(models_dir),
-            "--db",
-            str(tmp_path / "e.db"),
-            "--ready-file",
-            str(ready),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    import time
-
+    """Start `ugvedge edge` (the stack launcher), check /healthz, SIGTERM it; its output."""
     import httpx
 
-    try:
-        t_end = time.time() + 60
-        while not ready.exists() and time.time() < t_end and proc.poll() is None:
-            time.sleep(0.05)
-        info = json.loads(ready.read_text())
+    from ugvedge.config import Settings
+    from ugvedge_cli.stack import Launcher
+
+    with Launcher(Settings(), tmp_path / "logs") as launcher:
+        argv = ["--models-dir", str(models_dir), "--db", str(tmp_path / "e.db")]
+        child, info = launcher.start_edge("edge", argv, free_ports=True, timeout_s=60)
         h = httpx.get(f"http://127.0.0.1:{info['admin_port']}/healthz").json()
         assert h["status"] == "ok"
-    finally:
-        proc.terminate()
-        out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 0, out
+        code = launcher.stop(child, grace_s=30)
+    out = child.log_path.read_text()
+    assert code == 0, out
     assert "edge stopped" in out
     return out
 

@@ -1,13 +1,16 @@
-"""DeadlineQueue: one timer for every slot deadline; answered slots never fire."""
+"""DeadlineQueue: one timer for every slot deadline; answered slots never fire. The timing tests
+run on a virtual clock (``virtual_time``): deadlines fire at exact instants, whatever the load."""
 
 from __future__ import annotations
 
 import asyncio
 
+import pytest
+
 from edge_service.deadlines import DeadlineQueue
 
 
-def test_fires_after_the_delay_in_order_and_skips_answered() -> None:
+def test_fires_after_the_delay_in_order_and_skips_answered(virtual_time) -> None:
     async def go() -> tuple[list[tuple[str, float]], int, int]:
         live = {"a", "b", "c"}
         fired: list[tuple[str, float]] = []
@@ -24,9 +27,11 @@ def test_fires_after_the_delay_in_order_and_skips_answered() -> None:
         await asyncio.sleep(0.1)
         return fired, q.live(), len(q)
 
-    fired, live_left, queued = asyncio.run(go())
+    fired, live_left, queued = virtual_time(go())
     assert [x for x, _ in fired] == ["a", "c"]
-    assert 0.05 <= fired[0][1] < 0.09 and 0.07 <= fired[1][1] < 0.12
+    # each at its own deadline: "a" 0.05 s after it was added, "c" 0.05 s after 0.02 s
+    assert fired[0][1] == pytest.approx(0.05, abs=1e-6)
+    assert fired[1][1] == pytest.approx(0.07, abs=1e-6)
     assert live_left == 0 and queued == 0
 
 
@@ -45,19 +50,23 @@ def test_stale_heads_are_dropped_as_new_deadlines_arrive() -> None:
     assert asyncio.run(go()) == 1  # only the newest entry is kept, not a thousand
 
 
-def test_deadline_added_while_firing_gets_its_own_timer() -> None:
-    async def go() -> list[str]:
-        fired: list[str] = []
-        q: DeadlineQueue[str] = DeadlineQueue(0.02, is_live=lambda _x: True, on_due=fired.append)
+def test_deadline_added_while_firing_gets_its_own_timer(virtual_time) -> None:
+    async def go() -> list[tuple[str, float]]:
+        fired: list[tuple[str, float]] = []
+        loop = asyncio.get_running_loop()
+        q: DeadlineQueue[str] = DeadlineQueue(0.02, is_live=lambda _x: True, on_due=print)
 
         def due(x: str) -> None:
-            fired.append(x)
+            fired.append((x, loop.time()))
             if x == "first":
                 q.add("second")
 
         q._on_due = due
+        t0 = loop.time()
         q.add("first")
         await asyncio.sleep(0.1)
-        return fired
+        return [(x, t - t0) for x, t in fired]
 
-    assert asyncio.run(go()) == ["first", "second"]
+    fired = virtual_time(go())
+    assert [x for x, _ in fired] == ["first", "second"]
+    assert [t for _, t in fired] == pytest.approx([0.02, 0.04], abs=1e-6)

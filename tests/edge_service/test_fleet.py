@@ -97,3 +97,47 @@ def test_two_replicas_answer_for_the_fleet(
     assert now["counts"]["slots"] == 2  # a's own, live
     s = httpx.get(f"{a.admin_url}/v1/stats").json()
     assert s["episodes"] == 2 and s["k"]["front"]["frames"] == 10
+
+
+def test_a_pair_that_went_on_at_another_replica_is_not_stored_as_aborted_where_it_left(
+    tmp_path, pg_url, make_settings, start_edge, connect, report_episode
+) -> None:
+    """The proxy ends a live replica's streams (it left the proxy's healthy set) and the pair
+    goes on at the other replica: the replica it left does not store the episode as aborted
+    when its lost-UGV timeout passes (the world reports it to the other one), while a pair
+    lost there without going on anywhere is aborted as before. Every episode counts once."""
+    edges = []
+    for name in ("a", "b"):
+        s = make_settings(store_flush_s=FLUSH_S, ugv_lost_abort_s=1.0)
+        s.paths.db_path = tmp_path / f"{name}.sqlite3"
+        s.paths.db_url = pg_url
+        edges.append(start_edge(s))
+    a, b = edges
+    moved, solo = connect(a, "moved"), connect(a, "solo")
+    run_slots(moved, range(3))
+    run_slots(solo, range(2))
+    for u in (*moved.values(), *solo.values()):
+        u.stream.cancel()  # as the proxy's eviction (or a UGV's death) ends them
+    there = connect(b, "moved")  # the moved pair's UGVs join B mid-episode and go on
+    run_slots(there, range(3, 6))
+
+    def reasons() -> dict[str, int]:
+        return httpx.get(f"{a.admin_url}/v1/stats").json()["aborted_reasons"]
+
+    assert eventually(lambda: reasons().get("front_rear_lost") == 1)  # solo's abort
+
+    def settled() -> bool:  # moved's timer ran out too and its handling finished
+        p = a.service.pairs.pairs["moved"]
+        return p.episode.frames == 0 and not p.aborting and not p.abort_timers
+
+    eventually(lambda: a.call_soon(settled))
+    assert a.call_soon(lambda: a.service.pairs.pairs["moved"].aborted_episode_id) is None
+    episode_id = report_episode(there["front"], 9, "success", "success", 6)
+    eps = httpx.get(f"{b.admin_url}/v1/episodes").json()["episodes"]
+    assert sorted((e["pair_id"], e["outcome"]) for e in eps) == [
+        ("moved", "success"), ("solo", "aborted"),
+    ]  # fmt: skip
+    (stored,) = [e for e in eps if e["pair_id"] == "moved"]
+    assert stored["id"] == episode_id and stored["edge_slots"] == 3  # B's slots only
+    s = httpx.get(f"{b.admin_url}/v1/stats").json()
+    assert s["episodes"] == 1 and s["aborted"] == 1

@@ -87,7 +87,7 @@ def test_complete_overtaken_superseded_and_late(tmp_path) -> None:
     c.store.close()
 
 
-def test_deadline_uses_prior_then_last_latent(tmp_path) -> None:
+def test_deadline_uses_prior_then_last_latent(tmp_path, virtual_time) -> None:
     async def go():
         c, jobs = make(tmp_path, deadline=0.05)
         p = c.pair("d")
@@ -99,7 +99,7 @@ def test_deadline_uses_prior_then_last_latent(tmp_path) -> None:
         await asyncio.sleep(0.15)
         return c, p, jobs
 
-    c, p, jobs = run(go())
+    c, p, jobs = virtual_time(go())  # the 0.05 s deadlines on a virtual clock
     assert summary(jobs) == [
         (0, "deadline", ("front",), 0.1, -2.0),
         (1, "complete", ("front", "rear"), 0.3, 0.2),

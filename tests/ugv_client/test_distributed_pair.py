@@ -9,10 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
 import urllib.request
 from dataclasses import dataclass
@@ -24,6 +20,8 @@ from edge_service.background import EdgeInThread
 from edge_service.loading import load_models
 from edge_service.strategies import parse_strategy
 from ugvedge.config import ROLES
+from ugvedge_cli.stack import Launcher
+from ugvedge_cli.supervisor import Child
 from uplink_proxy.server import start_proxy_server
 
 SEED = 200_003
@@ -214,7 +212,7 @@ def test_back_to_back_episodes_distributed_equal_in_process(
         got = dist_channel[key]
         assert got[:2] == (bits, g), key
         assert got[2] == pytest.approx(t_up, rel=1e-12), key
-    # the two episodes' slots 0.. saw different gains (the same sequence before the fix)
+    # the two episodes' slots 0.. see different gains (the channel is keyed by the episode seed)
     n = min(st.slots for st in stats)
     per_episode = [[channel[(seed, t, r)][1] for t in range(n) for r in ROLES] for seed in seeds]
     assert per_episode[0] != per_episode[1]
@@ -300,45 +298,21 @@ def _globals(s) -> list[str]:
     return [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
 
 
-def _start_process(s, tmp_path: Path, tag: str, argv: list[str]) -> subprocess.Popen:
-    exe = Path(sys.executable).with_name("ugvedge")
-    log = (tmp_path / f"{tag}.log").open("wb")
-    return subprocess.Popen([str(exe), *_globals(s), *argv], stdout=log,
-                            stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
+def _launcher(s, tmp_path: Path) -> Launcher:
+    """The stack launcher, its children on this test stack's settings."""
+    return Launcher(s, tmp_path / "logs", globals_=_globals(s))
 
 
-def _start_edge_process(s, tmp_path: Path, tag: str) -> subprocess.Popen:
-    ready = tmp_path / f"edge-{tag}.ready"
-    ready.unlink(missing_ok=True)
-    proc = _start_process(s, tmp_path, f"edge-{tag}", ["edge", "--ready-file", str(ready)])
-    deadline = time.monotonic() + 90
-    while not ready.exists():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError((tmp_path / f"edge-{tag}.log").read_text()[-2000:])
-        time.sleep(0.1)
-    assert json.loads(ready.read_text())["grpc_port"] == s.service.edge_port
-    return proc
+def _start_edge_process(launcher: Launcher, tag: str) -> Child:
+    child, info = launcher.start_edge(f"edge-{tag}", timeout_s=90)
+    assert info["grpc_port"] == launcher.settings.service.edge_port
+    return child
 
 
-def _start_proxy_process(s, tmp_path: Path, tag: str) -> subprocess.Popen:
-    from ugvedge_cli.health_cmd import check
-
-    proc = _start_process(s, tmp_path, f"proxy-{tag}", ["proxy", "--no-metrics"])
-    deadline = time.monotonic() + 90
-    while not check("proxy", s, timeout_s=1.0)[0]:
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError((tmp_path / f"proxy-{tag}.log").read_text()[-2000:])
-        time.sleep(0.2)
-    return proc
-
-
-def _end(*procs: subprocess.Popen | None) -> None:
-    for p in procs:
-        if p is not None and p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-            p.wait(15)
+def _start_proxy_process(launcher: Launcher, tag: str) -> Child:
+    child = launcher.start_service(f"proxy-{tag}", ["proxy", "--no-metrics"])
+    launcher.wait_healthy(["proxy"], timeout_s=90)
+    return child
 
 
 def _rest(s, path: str):
@@ -384,14 +358,15 @@ def test_killing_edge_or_proxy_stops_both_ugvs_they_rejoin_nothing_stored_lost(
 
     async def scenario():
         world, rec = await dist.start_world(s)
-        edge_t = proc = proc2 = proxy = None
+        edge_t = proxy = None
+        launcher = _launcher(s, tmp_path)
         if victim == "edge":
-            proc = _start_edge_process(s, tmp_path, "a")
+            proc = _start_edge_process(launcher, "a")
             proxy = await start_proxy_server(s, serve_metrics=False)
         else:
             codecs, policies = load_models(s)
             edge_t = EdgeInThread(s, codecs=codecs, policies=policies).start()
-            proc = await asyncio.to_thread(_start_proxy_process, s, tmp_path, "a")
+            proc = await asyncio.to_thread(_start_proxy_process, launcher, "a")
         clients = dist.start_clients(s, episodes=1000, seed_start=SEED)
         front, rear = clients.front, clients.rear
         try:
@@ -406,8 +381,7 @@ def test_killing_edge_or_proxy_stops_both_ugvs_they_rejoin_nothing_stored_lost(
             before_stats = await asyncio.to_thread(_rest, s, "/v1/stats")
             kill_ep, kill_slot = rec.episode, world.clock.snapshot().slot
             n_before = len(rec.commands)
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
+            launcher.kill(proc)
             t_kill = time.monotonic()
             await _wait(lambda: min(front.stats.failsafe_stops, rear.stats.failsafe_stops) >= 1,
                         10, "no fail-safe within 10 s")  # fmt: skip
@@ -415,9 +389,10 @@ def test_killing_edge_or_proxy_stops_both_ugvs_they_rejoin_nothing_stored_lost(
             await asyncio.sleep(1.0)  # the UGVs are retrying Join now
             _check_stopped_within_two_slots(rec, n_before, kill_ep, kill_slot, ROLES)
             # it comes back on the same ports: both UGVs rejoin and drive again
-            start = _start_edge_process if victim == "edge" else _start_proxy_process
-            proc2 = await asyncio.to_thread(start, s, tmp_path, "b")
+            # (counted before the restart: a UGV may rejoin before the restart call returns)
             joins = {c: c.stats.joins for c in (front, rear)}
+            start = _start_edge_process if victim == "edge" else _start_proxy_process
+            await asyncio.to_thread(start, launcher, "b")
             slots, reported = front.stats.slots, front.stats.episodes_reported
             await _wait(lambda: front.stats.slots >= slots + 3 and rear.stats.slots >= 3, 60,
                         "UGVs did not resume")  # fmt: skip
@@ -433,7 +408,7 @@ def test_killing_edge_or_proxy_stops_both_ugvs_they_rejoin_nothing_stored_lost(
             if proxy is not None:
                 await proxy.stop(0.2)
             await world.stop()
-            _end(proc, proc2)
+            launcher.stop_all()
             if edge_t is not None:
                 edge_t.stop()
         return before_eps, before_stats, after_eps, after_stats, n_reported, fail_s
@@ -473,7 +448,8 @@ def test_killing_a_ugv_stops_its_partner_and_aborts_the_episode(tmp_path, stand_
         codecs, policies = load_models(s)
         edge = EdgeInThread(s, codecs=codecs, policies=policies).start()
         proxy = await start_proxy_server(s, serve_metrics=False)
-        front_proc = _start_process(s, tmp_path, "ugv-front", [
+        launcher = _launcher(s, tmp_path)
+        front_proc = launcher.start_service("ugv-front", [
             "ugv", "--role", "front", "--pair", "0", "--allow-untrained-encoder",
             "--episodes", "0", "--seed-start", str(SEED),
         ])  # fmt: skip
@@ -488,8 +464,7 @@ def test_killing_a_ugv_stops_its_partner_and_aborts_the_episode(tmp_path, stand_
                         180, "pair-0 never got going")  # fmt: skip
             kill_ep, kill_slot = rec.episode, world.clock.snapshot().slot
             n_before = len(rec.commands)
-            os.killpg(front_proc.pid, signal.SIGKILL)
-            front_proc.wait(10)
+            launcher.kill(front_proc)
             t_kill = time.monotonic()
             # the rear's next slots come (world deadline) and are answered with stop, until the
             # episode ends (the front's last command holds: the box may drop a slot later)
@@ -513,7 +488,7 @@ def test_killing_a_ugv_stops_its_partner_and_aborts_the_episode(tmp_path, stand_
                         "the other pair is not served")  # fmt: skip
             return eps, abort_s, other.front.stats.failsafe_stops
         finally:
-            _end(front_proc)
+            launcher.stop_all()
             await rear.stop()
             await other.stop()
             await proxy.stop(0.2)

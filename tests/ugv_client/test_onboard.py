@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ugv_client.encoder import OnboardEncoder
+from ugv_client.loadgen import LatentTrace, TraceError
 from ugv_client.onboard import CodecMismatchError, OnboardStack
-from ugv_client.replay import LatentTrace, TraceError
 from ugvedge.artifacts import ArtifactStore
 from ugvedge.codec import load_codec
 from ugvedge.config import load_settings

@@ -37,9 +37,9 @@ class _ResetAfterFirstLook(WorldClient):
 
 def test_rear_that_looked_before_the_reset_still_gets_slot_0() -> None:
     """The rear's first look sees no episode; the front resets before the rear's wait arrives.
-    The rear must begin slot 0 of the new episode at once. (It used to wait for slot 1 of the
-    new episode, which begins only when slot 0 closes without the rear, by the world's deadline
-    or its own 5 s wait: its first frame then came later than the edge's slot deadline.)"""
+    The rear must begin slot 0 of the new episode at once, not wait for slot 1 of the new
+    episode, which begins only when slot 0 closes without the rear (by the world's deadline or
+    its own 5 s wait), so that its first frame would come later than the edge's slot deadline."""
     s = load_settings(
         overrides={
             "sim": {"lidar_preset": "tiny", "max_slots": 4},

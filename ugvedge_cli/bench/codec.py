@@ -13,6 +13,7 @@ import typer
 from ugvedge.codec import CodecError, LsaCodec, PrefixCodec, fit_codec
 from ugvedge.frames import build_uplink_frame, decode_frame_latent, frame_bits, paper_bits
 from ugvedge.payload import pack_payload, unpack_payload
+from ugvedge.stats import quantiles
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
 
@@ -59,8 +60,7 @@ def _percentiles_us(fn: Callable[[], object], iters: int) -> dict[str, float]:
         t0 = clock()
         fn()
         samples[i] = clock() - t0
-    p50, p99 = np.percentile(samples, [50, 99]) / 1e3
-    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+    return quantiles(samples, (0.5, 0.99), scale=1e-3)  # ns -> us
 
 
 @app.command("codec")

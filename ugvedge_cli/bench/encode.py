@@ -20,6 +20,7 @@ import numpy as np
 import typer
 
 from ugvedge.config import ROLES
+from ugvedge.stats import quantiles
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
 
@@ -65,9 +66,8 @@ def resample(scan: np.ndarray, points: int) -> tuple[np.ndarray, str]:
     )
 
 
-def _percentiles_ms(samples_ns: np.ndarray) -> dict[str, float]:
-    p50, p95, p99 = np.percentile(samples_ns, [50, 95, 99]) / 1e6
-    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3), "p99": round(float(p99), 3)}
+def _percentiles_ms(samples_ns: np.ndarray) -> dict[str, float | None]:
+    return quantiles(samples_ns, (0.5, 0.95, 0.99), scale=1e-6)  # ns -> ms
 
 
 def _time(fn: Any, warmup: int, repeats: int) -> np.ndarray:

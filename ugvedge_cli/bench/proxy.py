@@ -29,6 +29,7 @@ from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.codec import LsaCodec
 from ugvedge.config import ROLES, Settings
 from ugvedge.frames import StreamBinding, build_uplink_frame
+from ugvedge.stats import quantile, quantiles
 from ugvedge.v1 import edge_pb2
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
@@ -142,12 +143,16 @@ async def _run(
     }
 
 
-def _stats_ms(x: np.ndarray) -> dict[str, float]:
-    p50, p99 = np.percentile(x, [50, 99]) * 1e3
+def _q(x: np.ndarray, q: float, scale: float = 1e3, ndigits: int = 4) -> float | None:
+    """Nearest-rank quantile of ``x`` times ``scale`` (s -> ms), rounded."""
+    v = quantile(x, q)
+    return None if v is None else round(v * scale, ndigits)
+
+
+def _stats_ms(x: np.ndarray) -> dict[str, float | None]:
     return {
-        "p50": round(float(p50), 4),
-        "p99": round(float(p99), 4),
-        "abs_p99": round(float(np.percentile(np.abs(x), 99) * 1e3), 4),
+        **quantiles(x, (0.5, 0.99), scale=1e3, ndigits=4),
+        "abs_p99": _q(np.abs(x), 0.99),
         "max": round(float(x.max() * 1e3), 4),
         "min": round(float(x.min() * 1e3), 4),
     }
@@ -223,8 +228,8 @@ def _summarize(s: Settings, raw: dict[str, Any], pairs: int, ks: list[int]) -> d
         by_gain[f"{g:g}"] = {
             "frames": int(m.sum()),
             "t_up_ms_mean": round(float(t_up_a[m].mean() * 1e3), 4),
-            "err_ms_p50": round(float(np.percentile(err[m], 50) * 1e3), 4),
-            "err_ms_p99": round(float(np.percentile(err[m], 99) * 1e3), 4),
+            "err_ms_p50": _q(err[m], 0.5),
+            "err_ms_p99": _q(err[m], 0.99),
         }
     cells = {(g, k) for g, k in zip(gains, kk, strict=True)}
     load = os.getloadavg()
@@ -233,14 +238,14 @@ def _summarize(s: Settings, raw: dict[str, Any], pairs: int, ks: list[int]) -> d
         "frames": int(len(err)),
         "pairs": pairs,
         "streams": 2 * pairs,
-        "delay_err_ms_p50": round(float(np.percentile(err, 50) * 1e3), 4),
-        "delay_err_ms_p99": round(float(np.percentile(err, 99) * 1e3), 4),
-        "abs_err_ms_p99": round(float(np.percentile(np.abs(err), 99) * 1e3), 4),
-        "rel_abs_err_p99": round(float(np.percentile(np.abs(err) / t_up_a, 99)), 5),
+        "delay_err_ms_p50": _q(err, 0.5),
+        "delay_err_ms_p99": _q(err, 0.99),
+        "abs_err_ms_p99": _q(np.abs(err), 0.99),
+        "rel_abs_err_p99": _q(np.abs(err) / t_up_a, 0.99, scale=1.0, ndigits=5),
         "target": "p99 of |err| / max(2 ms, 5% of T_up) <= 1",
-        "target_ratio_p99": round(float(np.percentile(ratio, 99)), 4),
+        "target_ratio_p99": _q(ratio, 0.99, scale=1.0),
         "target_frames_within": round(float(np.mean(ratio <= 1.0)), 5),
-        "target_met": bool(np.percentile(ratio, 99) <= 1.0),
+        "target_met": bool((quantile(ratio, 0.99) or 0.0) <= 1.0),
         "measured_as": (
             "upstream sink receive time - proxy arrival time - computed T_up, perf_counter in one "
             "process (includes the proxy->upstream loopback hop)"
@@ -249,7 +254,7 @@ def _summarize(s: Settings, raw: dict[str, Any], pairs: int, ks: list[int]) -> d
         "client_to_upstream_err_ms": _stats_ms(np.array(client_err)),
         "t_up_ms": {
             "min": round(float(t_up_a.min() * 1e3), 4),
-            "p50": round(float(np.median(t_up_a) * 1e3), 4),
+            "p50": _q(t_up_a, 0.5),
             "max": round(float(t_up_a.max() * 1e3), 4),
         },
         "gains_db": sorted({float(g) for g in gains}),

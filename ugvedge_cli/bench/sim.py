@@ -16,20 +16,20 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import typer
 from tqdm import tqdm
 
+from ugvedge.stats import quantile
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
 
 _SHM_CLIENT = """
 import json, sys, time
-import numpy as np
 from simulator.quiet import quiet_stdout
 with quiet_stdout():
     from simulator.shm_lidar import SharedMemoryLidar
     from ugvedge.config import SimSettings
+    from ugvedge.stats import quantile
     sim = SimSettings.model_validate_json(sys.argv[2])
     out = {}
     for preset in sys.argv[3].split(","):
@@ -41,14 +41,16 @@ with quiet_stdout():
                 n = len(lidar.scan())
                 ts.append(time.perf_counter() - t)
             out[preset] = {"rays": lidar.lidar.rays, "points": n,
-                           "p50": 1e3 * float(np.median(ts)),
-                           "p90": 1e3 * float(np.percentile(ts, 90))}
+                           "p50": 1e3 * quantile(ts, 0.5),
+                           "p90": 1e3 * quantile(ts, 0.9)}
 print(json.dumps(out))
 """
 
 
-def _p(xs: list[float], q: float) -> float:
-    return round(float(np.percentile(xs, q)) * 1e3, 3)
+def _p(xs: list[float], q: float) -> float | None:
+    """Nearest-rank ``q``-th percentile (0..100) of seconds, in ms."""
+    v = quantile(xs, q / 100.0)
+    return None if v is None else round(v * 1e3, 3)
 
 
 @app.command("sim")
@@ -131,7 +133,7 @@ def sim(
     result: dict[str, Any] = {
         "preset": s.sim.lidar_preset,
         "rays": lidar_preset.rays,
-        "points_p50": int(np.median(points)),
+        "points_p50": int(quantile(points, 0.5) or 0),
         "scan_ms_p50": _p(scan_all, 50),
         "scan_ms_p90": _p(scan_all, 90),
         "scan_ms_p50_1thread": _p(scan_one, 50),
@@ -139,7 +141,7 @@ def sim(
         "physics_ms_per_slot_p90": _p(physics, 90),
         "slot_ms_p50": _p(slot_t, 50),
         "slot_ms_p90": _p(slot_t, 90),
-        "realtime_factor_p50": round(s.sim.slot_s / float(np.median(slot_t)), 2),
+        "realtime_factor_p50": round(s.sim.slot_s / (quantile(slot_t, 0.5) or float("nan")), 2),
         "slots": slots,
         "episodes": episodes,
         "seed": seed,

@@ -1,7 +1,7 @@
 # The edge: `ugvedge edge` (the compose service `edge`). A StatefulSet so that every replica
-# has a stable name (edge-0, edge-1, ... at edge-N.edge-replicas), which is what a router
-# that pins each pair to one replica hashes over; the `edge` Service is the fleet's front
-# door for the admin API and, until that router exists, for gRPC (docs/SCALING.md).
+# has a stable name (edge-0, edge-1, ... at edge-N.edge-replicas), which the proxy's pair
+# router hashes over (overlays/fleet lists them); the `edge` Service is the fleet's front door
+# for the admin API and, with one replica (base, dev), the proxy's upstream (docs/SCALING.md).
 apiVersion: v1
 kind: Service
 metadata:

@@ -1,6 +1,8 @@
-# The channel-emulating uplink proxy: `ugvedge proxy` (the compose service `proxy`). One
-# replica: both UGVs of a pair must reach the same edge replica, and one proxy with its one
-# upstream connection guarantees that until the pair router exists (docs/SCALING.md).
+# The channel-emulating uplink proxy: `ugvedge proxy` (the compose service `proxy`). Here it
+# forwards to the `edge` Service (one edge replica); overlays/fleet makes it route pairs over
+# every replica (rendezvous hashing, docs/SCALING.md). One proxy replica: a pair's placement is
+# kept per proxy (sticky while its replica is healthy), and the Service could send a pair's two
+# UGVs to two proxies, whose placements agree only while their health histories do.
 apiVersion: v1
 kind: Service
 metadata:
