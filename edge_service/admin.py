@@ -19,7 +19,7 @@ import hmac
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, Response
@@ -237,9 +237,16 @@ SinceValue = Annotated[float, Field(allow_inf_nan=False)] | datetime
 
 
 def _since_seconds(since: float | datetime | None) -> float | None:
+    """Epoch seconds of ``since``; a date-time without an offset is UTC. Computed as a
+    difference of aware date-times, so any year the schema allows (0001-9999) works, where
+    ``datetime.timestamp`` on a naive value goes through local time and fails near year 1."""
     if isinstance(since, datetime):
-        return since.timestamp()
+        aware = since if since.tzinfo is not None else since.replace(tzinfo=UTC)
+        return (aware - _EPOCH).total_seconds()
     return since
+
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 
 
 def _printable(value: object) -> object:

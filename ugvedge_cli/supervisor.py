@@ -74,9 +74,7 @@ class Supervisor:
         return [
             c
             for c in self.children
-            if c.exited
-            and not c.stopped
-            and not (c.name in allowed and c.proc.returncode == 0)
+            if c.exited and not c.stopped and not (c.name in allowed and c.proc.returncode == 0)
         ]
 
     def stop(self, child: Child, grace_s: float) -> int | None:
