@@ -536,6 +536,7 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
     rows = result["strategies"]
     fixed = sorted((r for r in rows if r["kind"] == "fixed"), key=lambda r: r["k"])
@@ -588,6 +589,8 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
             )
         for r in adaptive:
             m, c = _marker(r["name"])
+            if r in budgets:  # one family, one marker: a shade per budget
+                c = plt.get_cmap("Greens")(0.45 + 0.5 * budgets.index(r) / max(1, len(budgets) - 1))
             ax.errorbar(
                 [r[key]],
                 [r["success_rate"]],
@@ -599,6 +602,9 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
                 label=r["name"],
             )
         ax.set_xscale("log")
+        ax.xaxis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _pos: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())  # no crowded 2x10^0 labels
         ax.set_xlabel(label)
         ax.grid(True, which="both", alpha=0.25)
     axes[0].set_ylabel("success rate (Wilson 95% CI)")

@@ -93,24 +93,14 @@ def plots_command(
     evals: Annotated[Path, typer.Option("--evals", help="folder of eval JSONs")] = Path(
         "runs/eval"
     ),
-    readme: Annotated[bool, typer.Option("--readme", help="update README's results table")] = False,
     window: Annotated[int, typer.Option("--window", min=1)] = 5,
-    note: Annotated[str, typer.Option("--note", help="README: a line above the table")] = "",
 ) -> None:
-    """The paper's Fig. 4a-c, 5, 6 and success-vs-k as PNGs under docs/ (and the README table)."""
-    from training.plots import make_figures, results_table, update_readme
+    """The paper's Fig. 4a-c, 5, 6 and success-vs-k as PNGs under docs/. The README's results
+    table comes from the frontier JSONs (`ugvedge frontier --from-json ... --readme README.md`)."""
+    from training.plots import make_figures
 
     s = settings_from(ctx)
     jsons = sorted(evals.glob("*.json")) if evals.is_dir() else []
     written = make_figures(phase1, phase2, jsons, Path(s.paths.docs_dir), window=window)
     for name, path in written.items():
         typer.echo(f"{name}: {path}")
-    if readme:
-        if not jsons:
-            fail(f"no eval JSONs under {evals}")
-        update_readme(
-            Path("README.md"),
-            results_table(jsons),
-            note=f"Generated from {evals}/*.json by `ugvedge plots --readme`. {note}\n\n",
-        )
-        typer.echo("README.md results table updated")
