@@ -28,7 +28,7 @@ import httpx
 import numpy as np
 import pytest
 from google.protobuf.message import DecodeError
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from ugvedge.frames import (
@@ -375,6 +375,7 @@ def _run_fuzz(start_edge, connect, expected, raw_stream, caplog, n: int) -> None
     valid.start()
 
     @settings(max_examples=n, deadline=None, database=None, derandomize=True,
+              phases=(Phase.explicit, Phase.generate),  # state moves: no replay or shrink
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:

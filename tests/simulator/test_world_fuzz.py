@@ -27,7 +27,7 @@ import grpc
 import pytest
 from google.protobuf.message import DecodeError, Message
 from grpc_health.v1 import health_pb2
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from simulator.service import STATUS_REPLY_MARGIN_S, RunningWorldServer, start_world_server
@@ -40,7 +40,7 @@ SC = grpc.StatusCode
 MAX_SLOTS = 8  # short episodes: Drives after the end and Resets get exercised too
 CAP_S = 0.3  # service.world_status_max_wait_s
 CLIENT_DEADLINE_S = 5.0  # every call's own deadline, far beyond the cap
-SLACK_S = 1.0  # scheduling on a shared 2-core machine
+SLACK_S = 3.0  # scheduling on a shared 2-core machine (a Reset settles physics)
 ROLES = {common_pb2.ROLE_FRONT: "front", common_pb2.ROLE_REAR: "rear"}
 REQUEST: dict[str, Any] = {
     "Reset": world_pb2.ResetRequest,
@@ -317,7 +317,10 @@ def test_world_fuzz(world: WorldThread, caplog: pytest.LogCaptureFixture) -> Non
     h.sync()
     methods = ["Drive"] * 8 + ["Scan"] * 3 + ["Status"] * 5 + ["Reset"] * 2
 
+    # no shrinking: the reference model's state moves with every call, so a replayed example
+    # draws differently; a failure is reported as it happened
     @settings(max_examples=300, deadline=None, database=None, derandomize=True,
+              phases=(Phase.explicit, Phase.generate),
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:

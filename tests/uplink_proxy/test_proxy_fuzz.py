@@ -22,7 +22,7 @@ import grpc
 import numpy as np
 import pytest
 from google.protobuf.message import DecodeError
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, Phase, assume, given, settings
 from hypothesis import strategies as st
 
 from ugvedge.config import load_settings
@@ -126,6 +126,7 @@ def test_bytes_that_are_no_message_get_invalid_argument(proxy: ProxyThread) -> N
     good = _frame(0).SerializeToString()
 
     @settings(max_examples=150, deadline=None, database=None, derandomize=True,
+              phases=(Phase.explicit, Phase.generate),  # state moves: no replay or shrink
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:
