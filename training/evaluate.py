@@ -7,13 +7,11 @@ unpicklable crosses a process boundary; results come back in seed order.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 from ugvedge.config import Settings
-
-_W: dict[str, Any] = {}
+from ugvedge.workers import map_in_workers, worker_state
 
 
 @dataclass(frozen=True)
@@ -30,7 +28,8 @@ class EvalSpec:
     coherence_slots: int = 1
 
 
-def _init(spec: EvalSpec) -> None:
+def init_eval_worker(spec: EvalSpec) -> dict[str, Any]:
+    """One worker's pipeline (``ugvedge.workers`` state): pair, strategy, policies."""
     import torch
 
     torch.set_num_threads(1)
@@ -47,7 +46,11 @@ def _init(spec: EvalSpec) -> None:
     policies = None
     if spec.controller == "policies" or strategy.needs_pi3:
         policies = load_policy_set(settings, spec.models_dir, spec.policy_paths, strategy.needs_pi3)
-    _W.update(pair=pair, strategy=strategy, policies=policies, controller=spec.controller)
+    return {"pair": pair, "strategy": strategy, "policies": policies, "controller": spec.controller}
+
+
+def close_eval_worker(state: dict[str, Any]) -> None:
+    state["pair"].close()
 
 
 def load_policy_set(
@@ -71,8 +74,9 @@ def load_policy_set(
 
 
 def _run(seed: int) -> Any:
-    return _W["pair"].run_episode(
-        seed, controller=_W["controller"], policies=_W["policies"], strategy=_W["strategy"]
+    w = worker_state()
+    return w["pair"].run_episode(
+        seed, controller=w["controller"], policies=w["policies"], strategy=w["strategy"]
     )
 
 
@@ -86,21 +90,17 @@ def evaluate(spec: EvalSpec, seeds: list[int], *, workers: int = 1, progress: bo
     results = []
     bar = tqdm(total=len(seeds), desc=f"eval {spec.strategy}", unit="ep", disable=not progress)
     try:
-        if workers <= 1:
-            _init(spec)
-            try:
-                for s in seeds:
-                    results.append(_run(int(s)))
-                    bar.update(1)
-                    bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
-            finally:
-                _W.pop("pair").close()
-        else:
-            with ProcessPoolExecutor(workers, initializer=_init, initargs=(spec,)) as pool:
-                for r in pool.map(_run, [int(s) for s in seeds]):
-                    results.append(r)
-                    bar.update(1)
-                    bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+        for r in map_in_workers(
+            init_eval_worker,
+            (spec,),
+            _run,
+            [int(s) for s in seeds],
+            workers=workers,
+            close=close_eval_worker,
+        ):
+            results.append(r)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
     finally:
         bar.close()
     out = {

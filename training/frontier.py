@@ -32,9 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -43,6 +41,7 @@ import numpy as np
 
 from ugvedge.config import ROLES, Settings
 from ugvedge.stats import bootstrap_mean_ci, mcnemar_exact_p, paired_bootstrap_p
+from ugvedge.workers import map_in_workers, worker_state
 
 FIXED_KS: tuple[int, ...] = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 127)
 ADAPTIVE: tuple[str, ...] = ("full", "random", "greedy", "drl")
@@ -230,25 +229,24 @@ def artifact_versions(settings: Settings, *, need_pi3: bool) -> dict[str, dict[s
 
 
 # -- running -------------------------------------------------------------------------------------
-_STRATEGIES: dict[str, Any] = {}  # per worker process: parsed strategies
 
 
-def _init_worker(spec: Any) -> None:
-    from training import evaluate
+def _init_worker(spec: Any) -> dict[str, Any]:
+    """The eval workers' own set-up (pair, codecs, encoders, policies) plus the strategies this
+    worker has parsed."""
+    from training.evaluate import init_eval_worker
 
-    evaluate._init(spec)  # the eval workers' own set-up: pair, codecs, encoders, policies
-    _STRATEGIES.clear()
+    return {**init_eval_worker(spec), "strategies": {}}
 
 
 def _run_task(task: Task) -> dict[str, Any]:
-    from training import evaluate
-
     name, seed = task
-    w = evaluate._W
-    if name not in _STRATEGIES:
-        _STRATEGIES[name] = make_strategy(name, w["pair"].settings)
+    w = worker_state()
+    strategies = w["strategies"]
+    if name not in strategies:
+        strategies[name] = make_strategy(name, w["pair"].settings)
     st = w["pair"].run_episode(
-        int(seed), controller=w["controller"], policies=w["policies"], strategy=_STRATEGIES[name]
+        int(seed), controller=w["controller"], policies=w["policies"], strategy=strategies[name]
     )
     return {"strategy": name, **st.summary()}
 
@@ -283,31 +281,20 @@ def run_tasks(
     try:
         if not tasks:
             return 0
-        if workers <= 1:
-            from training import evaluate
+        from training.evaluate import close_eval_worker
 
-            _init_worker(spec)
-            try:
-                for t in tasks:
-                    done(_run_task(t))
-            finally:
-                evaluate._W.pop("pair").close()
-            return ran
-        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(spec,)) as pool:
-            # a bounded window of submitted tasks keeps the plan's block order and lets an
-            # interrupt stop the run without a long queue to drain
-            queue = deque(tasks)
-            running: set[Future[dict[str, Any]]] = set()
-            try:
-                while queue or running:
-                    while queue and len(running) < 2 * workers:
-                        running.add(pool.submit(_run_task, queue.popleft()))
-                    finished, running = wait(running, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        done(fut.result())
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
+        # unordered: records are appended as episodes finish; the bounded window keeps the
+        # plan's block order
+        for rec in map_in_workers(
+            _init_worker,
+            (spec,),
+            _run_task,
+            list(tasks),
+            workers=workers,
+            close=close_eval_worker,
+            ordered=False,
+        ):
+            done(rec)
         return ran
     finally:
         bar.close()

@@ -198,3 +198,21 @@ def log_hist_quantile(
     frac = (rank - below) / float(h[i]) if h[i] else 0.0
     frac = min(max(frac, 0.0), 1.0)
     return lo * (hi / lo) ** frac
+
+
+def bucket_quantile(buckets: Sequence[tuple[float, float]], q: float) -> float | None:
+    """Prometheus ``histogram_quantile`` over cumulative (le, count) buckets: linear
+    interpolation inside the bucket holding the q-quantile; beyond the last finite bound, that
+    bound (as Prometheus answers); None without observations."""
+    bs = sorted(buckets)
+    if not bs or bs[-1][1] <= 0:
+        return None
+    rank = q * bs[-1][1]
+    lo_le, lo_c = 0.0, 0.0
+    for le, c in bs:
+        if c >= rank:
+            if math.isinf(le):
+                return lo_le
+            return lo_le + (le - lo_le) * ((rank - lo_c) / (c - lo_c) if c > lo_c else 1.0)
+        lo_le, lo_c = le, c
+    return lo_le

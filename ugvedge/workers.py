@@ -12,8 +12,9 @@ Core module: the standard library only.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
 
 _STATE: dict[str, Any] = {}
@@ -37,10 +38,13 @@ def map_in_workers(
     *,
     workers: int,
     close: Callable[[dict[str, Any]], None] | None = None,
+    ordered: bool = True,
 ) -> Iterator[Any]:
-    """``fn(item)`` for each item, in order, as the results come. With ``workers <= 1`` the state
-    is built here and ``close(state)`` releases it when the map ends (or fails); pool workers
-    release theirs when they exit."""
+    """``fn(item)`` for each item, as the results come: in item order, or (``ordered=False``) as
+    each finishes, with at most 2 x ``workers`` items submitted at a time, so the pool keeps the
+    items' order of work and an interrupt leaves no long queue to drain. With ``workers <= 1``
+    the state is built here and ``close(state)`` releases it when the map ends (or fails); pool
+    workers release theirs when they exit."""
     if workers <= 1:
         _initialize(init, init_args)
         try:
@@ -52,4 +56,18 @@ def map_in_workers(
             _STATE.clear()
         return
     with ProcessPoolExecutor(workers, initializer=_initialize, initargs=(init, init_args)) as pool:
-        yield from pool.map(fn, list(items))
+        if ordered:
+            yield from pool.map(fn, list(items))
+            return
+        queue = deque(items)
+        running: set[Future[Any]] = set()
+        try:
+            while queue or running:
+                while queue and len(running) < 2 * workers:
+                    running.add(pool.submit(fn, queue.popleft()))
+                finished, running = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    yield fut.result()
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise

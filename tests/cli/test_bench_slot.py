@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from ugvedge.stats import bucket_quantile
 from ugvedge_cli.bench.slot import (
     DistributedRun,
     WorldSlot,
     distributed_rows,
-    hist_quantile,
     stage_table,
 )
 from ugvedge_cli.main import app
@@ -233,10 +233,10 @@ def test_stage_table_shares_and_percentiles() -> None:
 
 def test_hist_quantile_interpolates_like_prometheus() -> None:
     buckets = [(0.001, 0.0), (0.002, 50.0), (0.005, 100.0), (float("inf"), 100.0)]
-    assert hist_quantile(buckets, 0.5) == pytest.approx(0.002)
-    assert hist_quantile(buckets, 0.25) == pytest.approx(0.0015)
-    assert hist_quantile(buckets, 0.99) == pytest.approx(0.002 + 0.003 * 0.98)
-    assert hist_quantile([(float("inf"), 0.0)], 0.5) is None
+    assert bucket_quantile(buckets, 0.5) == pytest.approx(0.002)
+    assert bucket_quantile(buckets, 0.25) == pytest.approx(0.0015)
+    assert bucket_quantile(buckets, 0.99) == pytest.approx(0.002 + 0.003 * 0.98)
+    assert bucket_quantile([(float("inf"), 0.0)], 0.5) is None
 
 
 def _ugv(role: str, t0: float, *, framed: float, t_up: float, dl: float, driven: float) -> dict:

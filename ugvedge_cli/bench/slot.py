@@ -43,6 +43,7 @@ import numpy as np
 import typer
 
 from ugvedge.config import ROLES, Settings
+from ugvedge.stats import bucket_quantile, quantile
 from ugvedge_cli.bench import app
 from ugvedge_cli.common import fail, settings_from, write_json
 
@@ -107,8 +108,8 @@ def stage_table(
     for name in names:
         v = np.asarray([r[name] for r in rows if name in r], dtype=np.float64)
         out[name] = {
-            "p50_ms": _ms(float(np.percentile(v, 50))),
-            "p99_ms": _ms(float(np.percentile(v, 99))),
+            "p50_ms": _ms(quantile(v, 0.50)),
+            "p99_ms": _ms(quantile(v, 0.99)),
             "mean_ms": _ms(float(v.mean())),
             "share": round(float(v.sum()) / len(rows) / mean_slot, 4) if mean_slot > 0 else None,
             "slots": int(v.size),
@@ -188,8 +189,8 @@ def _summary(
         "slots": len(rows),
         "warmup_slots": warmup,
         "seeds": seeds,
-        "slot_ms_p50": _ms(float(np.percentile(slot, 50))) if slot.size else None,
-        "slot_ms_p99": _ms(float(np.percentile(slot, 99))) if slot.size else None,
+        "slot_ms_p50": _ms(quantile(slot, 0.50)) if slot.size else None,
+        "slot_ms_p99": _ms(quantile(slot, 0.99)) if slot.size else None,
         "slot_ms_mean": _ms(float(slot.mean())) if slot.size else None,
         "over_slot_fraction": round(float((slot > s.sim.slot_s).mean()), 4) if slot.size else None,
         "realtime_miss_fraction": realtime_miss,
@@ -396,23 +397,6 @@ def _hist_window(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
         "sum": b["sum"] - a["sum"],
         "count": b["count"] - a["count"],
     }
-
-
-def hist_quantile(buckets: Sequence[tuple[float, float]], q: float) -> float | None:
-    """Prometheus ``histogram_quantile``: linear interpolation inside the bucket holding the
-    q-quantile of cumulative (le, count) buckets; None without observations."""
-    bs = sorted(buckets)
-    if not bs or bs[-1][1] <= 0:
-        return None
-    rank = q * bs[-1][1]
-    lo_le, lo_c = 0.0, 0.0
-    for le, c in bs:
-        if c >= rank:
-            if math.isinf(le):
-                return lo_le  # beyond the last finite bound: its lower edge, as Prometheus does
-            return lo_le + (le - lo_le) * ((rank - lo_c) / (c - lo_c) if c > lo_c else 1.0)
-        lo_le, lo_c = le, c
-    return lo_le
 
 
 def _counters(s: Settings, after_seq: int = 0) -> dict[str, Any]:
@@ -633,8 +617,8 @@ def _edge_stages(run: DistributedRun, slot_mean_s: float) -> dict[str, dict[str,
     if h and h["count"] > 0:
         mean = h["sum"] / h["count"]
         out["edge.inference"] = {
-            "p50_ms": _ms(hist_quantile(h["buckets"], 0.50)),
-            "p99_ms": _ms(hist_quantile(h["buckets"], 0.99)),
+            "p50_ms": _ms(bucket_quantile(h["buckets"], 0.50)),
+            "p99_ms": _ms(bucket_quantile(h["buckets"], 0.99)),
             "mean_ms": _ms(mean),
             "share": round(mean / slot_mean_s, 4) if slot_mean_s > 0 else None,
             "slots": int(h["count"]),
@@ -651,8 +635,8 @@ def _proxy_block(run: DistributedRun) -> dict[str, Any]:
     return {
         "frames": int(hold["count"]),
         "hold_ms_mean": _ms(hold["sum"] / hold["count"]),
-        "hold_ms_p50_histogram": _ms(hist_quantile(hold["buckets"], 0.50)),
-        "hold_ms_p99_histogram": _ms(hist_quantile(hold["buckets"], 0.99)),
+        "hold_ms_p50_histogram": _ms(bucket_quantile(hold["buckets"], 0.50)),
+        "hold_ms_p99_histogram": _ms(bucket_quantile(hold["buckets"], 0.99)),
         "hold_error_ms_mean": _ms(err["sum"] / err["count"]) if err["count"] else None,
         "what": "the proxy's own measured hold (arrival -> upstream write) over the window, "
         "from its /metrics histograms; hold error = measured hold - computed T_up",
