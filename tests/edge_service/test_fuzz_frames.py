@@ -375,7 +375,8 @@ def _run_fuzz(start_edge, connect, expected, raw_stream, caplog, n: int) -> None
     valid.start()
 
     @settings(max_examples=n, deadline=None, database=None, derandomize=True,
-              phases=(Phase.explicit, Phase.generate),  # state moves: no replay or shrink
+              # the model's state moves with every example: no shrinking replays
+              phases=(Phase.explicit, Phase.reuse, Phase.generate, Phase.target),
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:

@@ -320,7 +320,7 @@ def test_world_fuzz(world: WorldThread, caplog: pytest.LogCaptureFixture) -> Non
     # no shrinking: the reference model's state moves with every call, so a replayed example
     # draws differently; a failure is reported as it happened
     @settings(max_examples=300, deadline=None, database=None, derandomize=True,
-              phases=(Phase.explicit, Phase.generate),
+              phases=(Phase.explicit, Phase.reuse, Phase.generate, Phase.target),
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:

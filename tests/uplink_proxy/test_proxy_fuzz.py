@@ -126,7 +126,8 @@ def test_bytes_that_are_no_message_get_invalid_argument(proxy: ProxyThread) -> N
     good = _frame(0).SerializeToString()
 
     @settings(max_examples=150, deadline=None, database=None, derandomize=True,
-              phases=(Phase.explicit, Phase.generate),  # state moves: no replay or shrink
+              # the model's state moves with every example: no shrinking replays
+              phases=(Phase.explicit, Phase.reuse, Phase.generate, Phase.target),
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(st.data())
     def fuzz(data: st.DataObject) -> None:
