@@ -345,8 +345,10 @@ def test_world_fuzz(world: WorldThread, caplog: pytest.LogCaptureFixture) -> Non
     print(f"world fuzz: {sum(o.values())} calls, {h.slots_closed} slots closed, "
           f"{len(h.waits)} blocking Status calls, {dict(o)}")  # fmt: skip
     assert not any("UNKNOWN" in k or "INTERNAL" in k for k in o), o
-    for code in ("OK", "INVALID_ARGUMENT", "FAILED_PRECONDITION", "OUT_OF_RANGE"):
-        assert any(k.endswith(code) for k in o), (code, o)  # each verdict was exercised
+    # each common verdict was exercised (which others come up depends on when slots close, so
+    # on the machine's speed: the reference model checks whichever do, exactly)
+    for code in ("OK", "INVALID_ARGUMENT", "FAILED_PRECONDITION"):
+        assert any(k.endswith(code) for k in o), (code, o)
     assert o["Reset OK"] and o["Scan OK"] and h.slots_closed >= 5, (h.slots_closed, o)
     assert sum(v for k, v in o.items() if "(bytes)" in k) >= 20, o
     assert h.waits, "no Status call blocked"
