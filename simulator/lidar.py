@@ -155,26 +155,17 @@ def make_lidar(
     """The LiDAR of ``sim`` (preset, field of view, ranges, threads) on the caster of
     ``sim.lidar_backend``. ``state_key`` is used by the Embree caster only (when to rebuild or
     re-pose its scene; see ``EmbreeLidar``): ``rayTestBatch`` always sees the live world."""
-    if sim.lidar_backend == "embree":
-        from simulator.embree_lidar import EmbreeLidar  # imports embreex only when chosen
-
-        return EmbreeLidar(
-            client_id,
-            sim.preset(),
-            vfov_deg=sim.lidar_vfov_deg,
-            min_range_m=sim.lidar_min_range_m,
-            max_range_m=sim.lidar_max_range_m,
-            num_threads=sim.lidar_threads,
-            state_key=state_key,
-        )
-    return Lidar(
-        client_id,
-        sim.preset(),
+    common = dict(
         vfov_deg=sim.lidar_vfov_deg,
         min_range_m=sim.lidar_min_range_m,
         max_range_m=sim.lidar_max_range_m,
         num_threads=sim.lidar_threads,
     )
+    if sim.lidar_backend == "embree":
+        from simulator.embree_lidar import EmbreeLidar  # imports embreex only when chosen
+
+        return EmbreeLidar(client_id, sim.preset(), state_key=state_key, **common)
+    return Lidar(client_id, sim.preset(), **common)
 
 
 def connect_shared_memory(key: int) -> int:
