@@ -30,6 +30,7 @@ triangle copy of the world, checked against this class hit for hit).
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -155,7 +156,7 @@ def make_lidar(
     """The LiDAR of ``sim`` (preset, field of view, ranges, threads) on the caster of
     ``sim.lidar_backend``. ``state_key`` is used by the Embree caster only (when to rebuild or
     re-pose its scene; see ``EmbreeLidar``): ``rayTestBatch`` always sees the live world."""
-    common = dict(
+    common: dict[str, Any] = dict(
         vfov_deg=sim.lidar_vfov_deg,
         min_range_m=sim.lidar_min_range_m,
         max_range_m=sim.lidar_max_range_m,

@@ -45,6 +45,7 @@ import typer
 from ugvedge.config import ROLES, Settings
 from ugvedge.stats import bucket_quantile, quantile
 from ugvedge_cli.bench import app
+from ugvedge_cli.bench.encode import _cpu_model
 from ugvedge_cli.common import fail, settings_from, write_json
 
 MODES = ("inprocess", "distributed")
@@ -131,16 +132,6 @@ def _stage_order() -> list[str]:
     out += ["edge.slot", "edge.inference", "edge_inference"]
     out += [f"grpc.drive.{r}" for r in ROLES]
     return [*out, "physics", "other"]
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _machine(load_start: tuple[float, float, float]) -> dict[str, Any]:
