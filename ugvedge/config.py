@@ -563,10 +563,12 @@ class Phase1PpoSettings(BaseModel):
         "would put most samples on the clip bounds); dagger keeps the students' 0.05",
     )
     warm_action_std: float | None = Field(
-        None,
+        0.01,
         gt=0,
         description="dagger: the actions' Gaussian std to start PPO from (exploration); None "
-        "keeps the students' own (DAgger sets 0.05)",
+        "keeps the students' own 0.05. 0.01 because the clamp does not survive more: with the "
+        "students' means plus N(0, 0.05) noise on pi2's actions the box drops within 20-80 "
+        "slots, with 0.01 on both the episodes end as the deterministic students' do",
     )
     critic_warmup_rollouts: int = Field(
         5,
