@@ -52,11 +52,41 @@ def _plot_band(ax: Any, series: list[np.ndarray], window: int, label: str, color
     return how
 
 
+GROUP_KEY = "_group"  # set on a phase-1 PPO run's first row by ``make_figures``
+
+
+def phase1_ppo_config(run_dir: Path) -> dict[str, Any]:
+    """The training config of a phase-1 PPO run: its summary.json, else (a run still going) its
+    latest checkpoint's state; {} when neither is there."""
+    run_dir = Path(run_dir)
+    summary = run_dir / "summary.json"
+    if summary.exists():
+        return dict(json.loads(summary.read_text()).get("config", {}))
+    latest = run_dir / "checkpoints" / "latest.json"
+    if latest.exists():
+        state = run_dir / "checkpoints" / json.loads(latest.read_text())["dir"] / "state.json"
+        if state.exists():
+            return dict(json.loads(state.read_text()).get("config", {}))
+    return {}
+
+
+def phase1_ppo_group(init: str, config: dict[str, Any]) -> str:
+    """A curve's name: runs with the same initialisation and learning hyperparameters share one
+    (and one band); runs of other learning rates or rollout lengths get their own."""
+    if not config:
+        return init
+    return (
+        f"{init}, lr {float(config.get('learning_rate', 0)):g}, "
+        f"{int(config.get('episodes_per_update', 1))} ep/update"
+    )
+
+
 def _by_init(runs: list[list[dict]]) -> dict[str, list[list[dict]]]:
-    """Phase-1 PPO runs grouped by their initialisation (the CSV's ``init`` column)."""
+    """Phase-1 PPO runs grouped by their initialisation and hyperparameters (the group name
+    ``make_figures`` sets, else the CSV's ``init`` column)."""
     out: dict[str, list[list[dict]]] = {}
     for rows in runs:
-        out.setdefault(rows[0].get("init", "?"), []).append(rows)
+        out.setdefault(rows[0].get(GROUP_KEY) or rows[0].get("init", "?"), []).append(rows)
     return out
 
 
@@ -67,7 +97,7 @@ def _plot_ppo_curves(ax: Any, runs: list[list[dict]], key: str, window: int) -> 
     for i, (init, rs) in enumerate(sorted(_by_init(runs).items())):
         color = ("C0", "C3", "C2", "C4")[i % 4]
         seeds = ",".join(sorted({r[0]["seed"] for r in rs}, key=int))
-        how = _plot_band(ax, _series(rs, key), window, f"{init} init (seeds {seeds})", color)
+        how = _plot_band(ax, _series(rs, key), window, f"{init} (seeds {seeds})", color)
         hows.append(f"{init}: {how}")
         first = rs[0]
         ppo = [int(r["episode"]) for r in first if r["stage"] == "ppo"]
@@ -95,11 +125,14 @@ def make_figures(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
-    p1 = [
-        read_csv(Path(d) / "episodes.csv")
-        for d in phase1_runs
-        if (Path(d) / "episodes.csv").exists()
-    ]
+    p1 = []
+    for d in phase1_runs:
+        if not (Path(d) / "episodes.csv").exists():
+            continue
+        rows = read_csv(Path(d) / "episodes.csv")
+        if rows and "stage" in rows[0]:
+            rows[0][GROUP_KEY] = phase1_ppo_group(rows[0]["init"], phase1_ppo_config(Path(d)))
+        p1.append(rows)
     p2 = [
         read_csv(Path(d) / "episodes.csv")
         for d in phase2_runs
@@ -146,7 +179,7 @@ def make_figures(
     if p1 or p2:
         fig, ax = plt.subplots(figsize=(6, 3.6))
         groups5 = [
-            (rs, f"phase 1 (PPO, {init} init)", f"C{i}")
+            (rs, f"phase 1 (PPO, {init})", f"C{i}")
             for i, (init, rs) in enumerate(_by_init(ppo1).items())
         ]
         for runs, label, color in (
