@@ -511,9 +511,17 @@ def _marker(name: str) -> tuple[str, str]:
     return _MARKERS.get(name.split(":", 1)[0], ("P", "C7"))
 
 
+def ray_caster(result: dict[str, Any]) -> str:
+    """The run's LiDAR ray caster: ``sim.lidar_backend`` from its overrides, else the default."""
+    over = result.get("settings", {}).get("overrides", {}) or {}
+    return str((over.get("sim") or {}).get("lidar_backend", "pybullet"))
+
+
 def _title(result: dict[str, Any]) -> str:
     st = result.get("settings", {})
-    return f"channel {st.get('channel_mode', '?')}, LiDAR {st.get('lidar_preset', '?')}"
+    caster = ray_caster(result)
+    rays = "" if caster == "pybullet" else f" ({caster} rays)"
+    return f"channel {st.get('channel_mode', '?')}, LiDAR {st.get('lidar_preset', '?')}{rays}"
 
 
 def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
@@ -674,8 +682,12 @@ def table_note(result: dict[str, Any], source: str) -> str:
 
 
 def doc_key(result: dict[str, Any]) -> str:
+    """``<mode>-<preset>``, plus ``-<caster>`` for a ray caster other than PyBullet (the
+    reference), so runs that differ only in their caster get sections of their own."""
     st = result.get("settings", {})
-    return f"{st.get('channel_mode', 'unknown')}-{st.get('lidar_preset', 'unknown')}"
+    key = f"{st.get('channel_mode', 'unknown')}-{st.get('lidar_preset', 'unknown')}"
+    caster = ray_caster(result)
+    return key if caster == "pybullet" else f"{key}-{caster}"
 
 
 def update_doc(doc: str | Path, result: dict[str, Any], block: str) -> Path:

@@ -21,6 +21,7 @@ from training.frontier import (
     nearest_fixed,
     pending_tasks,
     plan_tasks,
+    table_note,
     update_doc,
 )
 from ugvedge.config import Settings
@@ -236,6 +237,17 @@ def test_table_and_doc_sections(tmp_path: Path) -> None:
     text = doc.read_text()
     assert "second" in text and "first" not in text and "L\n" in text
     assert text.count("<!-- frontier:markov-light:start -->") == 1
+    embree = {
+        "settings": {
+            "channel_mode": "markov",
+            "lidar_preset": "light",
+            "overrides": {"sim": {"lidar_backend": "embree"}},
+        }
+    }
+    update_doc(doc, {**out, **embree}, "E\n")  # another caster: a section of its own
+    text = doc.read_text()
+    assert "<!-- frontier:markov-light-embree:start -->\nE\n" in text and "second" in text
+    assert "LiDAR light (embree rays)" in table_note({**out, **embree}, "x.json")
 
 
 def test_render_from_json_into_readme_and_doc(tmp_path: Path) -> None:
