@@ -313,17 +313,19 @@ class Launcher(Supervisor):
         """Start `ugvedge edge` (``--host 127.0.0.1 --port 0 --admin-port 0`` with
         ``free_ports``) and wait for its ready file; the child and the file's content (pid,
         grpc_port, admin_port)."""
-        ready = self.log_dir / f"{name}.ready.json"
-        ready.unlink(missing_ok=True)
         ports = ["--host", "127.0.0.1", "--port", "0", "--admin-port", "0"] if free_ports else []
-        child = self.start_service(name, ["edge", *ports, *argv, "--ready-file", str(ready)])
-        deadline = time.monotonic() + timeout_s
-        while not ready.exists():
-            if child.exited or time.monotonic() > deadline:
-                self.stop(child, grace_s=5.0)
-                raise StackError(
-                    f"{name} did not get ready (exit {child.proc.returncode}); last log lines "
-                    f"({child.log_path}):\n{child.log_tail()}"
-                )
-            time.sleep(0.05)
-        return child, dict(json.loads(ready.read_text()))
+        extra = list(argv)
+        return self.start_with_ready_file(
+            name,
+            lambda ready: [
+                *self.prog,
+                *self.globals,
+                "edge",
+                *ports,
+                *extra,
+                "--ready-file",
+                str(ready),
+            ],
+            timeout_s,
+            error=StackError,
+        )

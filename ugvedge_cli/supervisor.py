@@ -5,13 +5,16 @@ SIGKILL after a grace), so Ctrl-C leaves no orphans and no ports held."""
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +91,31 @@ class Supervisor:
             log.warning("%s did not stop in %.0f s; killing it", child.name, grace_s)
             _signal_group(child.proc.pid, signal.SIGKILL)
             return child.proc.wait(5.0)
+
+    def start_with_ready_file(
+        self,
+        name: str,
+        argv_for: Callable[[Path], list[str]],
+        timeout_s: float,
+        error: type[Exception] = RuntimeError,
+    ) -> tuple[Child, dict[str, Any]]:
+        """Start child ``name`` with ``argv_for(ready_file)`` (the ready file in ``log_dir``)
+        and wait until the child writes it; the child and the file's JSON. If the child exits
+        or is not ready in ``timeout_s``, it is stopped and ``error`` raised with its last log
+        lines."""
+        ready = self.log_dir / f"{name}.ready.json"
+        ready.unlink(missing_ok=True)
+        child = self.start(name, argv_for(ready))
+        deadline = time.monotonic() + timeout_s
+        while not ready.exists():
+            if child.exited or time.monotonic() > deadline:
+                self.stop(child, grace_s=5.0)
+                raise error(
+                    f"{name} did not get ready (exit {child.proc.returncode}); last log lines "
+                    f"({child.log_path}):\n{child.log_tail()}"
+                )
+            time.sleep(0.05)
+        return child, dict(json.loads(ready.read_text()))
 
     def kill(self, child: Child) -> int | None:
         """SIGKILL the child's process group (a crash, for fault tests)."""

@@ -21,7 +21,6 @@ import json
 import os
 import signal
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -120,19 +119,7 @@ def start_echo(
     """Start the echo server as the child ``name`` of ``sup`` (its log and ready file in
     ``sup.log_dir``) and wait until it serves; the child and ``{"pid", "grpc_port"}``.
     RuntimeError with its last log lines if it exits or is not ready in ``timeout_s``."""
-    ready = sup.log_dir / f"{name}.ready.json"
-    ready.unlink(missing_ok=True)
-    child = sup.start(name, command(ready))
-    deadline = time.monotonic() + timeout_s
-    while not ready.exists():
-        if child.exited or time.monotonic() > deadline:
-            sup.stop(child, grace_s=5.0)
-            raise RuntimeError(
-                f"{name} did not get ready (exit {child.proc.returncode}); last log lines "
-                f"({child.log_path}):\n{child.log_tail()}"
-            )
-        time.sleep(0.05)
-    return child, dict(json.loads(ready.read_text()))
+    return sup.start_with_ready_file(name, command, timeout_s)
 
 
 def thread_ticks(pid: int) -> dict[str, int]:
