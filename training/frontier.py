@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ DEFAULT_BLOCK = 10  # seeds per block: every strategy finishes a block before th
 RUN_FILE = "run.json"
 DOC_MARK = "<!-- frontier:{key}:{end} -->"
 Task = tuple[str, int]  # (strategy spec, layout seed)
+log = logging.getLogger(__name__)
 
 
 class FrontierError(RuntimeError):
@@ -161,13 +163,39 @@ class RecordStore:
         for s in strategies:
             self.path_for(s).unlink(missing_ok=True)
 
-    def check_run(self, run: dict[str, Any], *, resume: bool) -> None:
+    def check_run(
+        self,
+        run: dict[str, Any],
+        *,
+        resume: bool,
+        pi3_artifact: str = "pi3",
+        reads_pi3: Callable[[str], bool] = lambda name: name == "drl",
+    ) -> list[str]:
         """Write ``run.json``; when resuming over records of another run, refuse (FrontierError
-        naming what differs)."""
+        naming what differs). One difference is not refused: another pi3 (a retrained one).
+        The strategies that read pi3 (``reads_pi3``) have their records set aside as
+        ``<file>.pi3-<old sha256[:8]>`` and run again; the others did not use pi3, so their
+        records stay. A run that loads no pi3 keeps the recorded pi3's hash. Returns the
+        strategies set aside."""
         path = self.out_dir / RUN_FILE
-        if resume and path.exists() and self.load():
+        set_aside: list[str] = []
+        done = self.load() if resume and path.exists() else {}
+        if done:
             old = json.loads(path.read_text())
             diff = sorted(k for k in set(old) | set(run) if old.get(k) != run.get(k))
+            if diff == ["artifacts_sha256"]:
+                oa, na = dict(old[diff[0]]), dict(run[diff[0]])
+                old_pi3, new_pi3 = oa.pop(pi3_artifact, None), na.pop(pi3_artifact, None)
+                if oa == na:
+                    diff = []
+                    if old_pi3 is not None and new_pi3 is None:
+                        run = {**run, "artifacts_sha256": {**na, pi3_artifact: old_pi3}}
+                    elif old_pi3 is not None and new_pi3 != old_pi3:
+                        for name in sorted(done):
+                            if reads_pi3(name):
+                                f = self.path_for(name)
+                                f.rename(f.with_name(f"{f.name}.pi3-{old_pi3[:8]}"))
+                                set_aside.append(name)
             if diff:
                 raise FrontierError(
                     f"{self.out_dir} holds records of a run with other {', '.join(diff)}; use "
@@ -175,6 +203,7 @@ class RecordStore:
                 )
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(run, indent=2, sort_keys=True) + "\n")
+        return set_aside
 
 
 def pending_tasks(tasks: Sequence[Task], done: dict[str, dict[int, Any]]) -> list[Task]:
@@ -245,10 +274,20 @@ def _run_task(task: Task) -> dict[str, Any]:
     strategies = w["strategies"]
     if name not in strategies:
         strategies[name] = make_strategy(name, w["pair"].settings)
+    adaptive = fixed_k_of(name) is None
     st = w["pair"].run_episode(
-        int(seed), controller=w["controller"], policies=w["policies"], strategy=strategies[name]
+        int(seed),
+        controller=w["controller"],
+        policies=w["policies"],
+        strategy=strategies[name],
+        record_k=adaptive,
     )
-    return {"strategy": name, **st.summary()}
+    rec = {"strategy": name, **st.summary()}
+    if adaptive:  # what k_vs_gain needs: k against the gain seen, binned (a few hundred bytes)
+        from training.k_vs_gain import episode_k_by_gain
+
+        rec["k_by_gain"] = episode_k_by_gain(st.k_trace, st.gain_trace)
+    return rec
 
 
 def run_tasks(
@@ -325,6 +364,12 @@ def summarize_strategy(
     r3 = [float(r["r3_per_step"]) for r in recs]
     lo, hi = bootstrap_mean_ci(r3, n_boot=n_boot, seed=boot_seed)
     k = fixed_k_of(name)
+    extra: dict[str, Any] = {}
+    binned = [r["k_by_gain"] for r in recs if "k_by_gain" in r]
+    if binned:
+        from training.k_vs_gain import aggregate_k_by_gain
+
+        extra["k_by_gain"] = aggregate_k_by_gain(binned, seed=boot_seed)
     return {
         "name": name,
         "kind": "fixed" if k is not None else "adaptive",
@@ -343,6 +388,7 @@ def summarize_strategy(
         "reasons": s["reasons"],
         "mean_slots": s["mean_slots"],
         "seeds": [int(recs[0]["seed"]), int(recs[-1]["seed"])],
+        **extra,
     }
 
 
@@ -522,6 +568,17 @@ def _title(result: dict[str, Any]) -> str:
     caster = ray_caster(result)
     rays = "" if caster == "pybullet" else f" ({caster} rays)"
     return f"channel {st.get('channel_mode', '?')}, LiDAR {st.get('lidar_preset', '?')}{rays}"
+
+
+def plot_k_gain(result: dict[str, Any], path: str | Path) -> Path | None:
+    """``training.k_vs_gain``'s plot of every adaptive strategy in ``result`` whose records
+    carry the binned (gain seen, k) pairs; None when none does."""
+    from training.k_vs_gain import plot_k_vs_gain
+
+    by = {r["name"]: r["k_by_gain"] for r in result["strategies"] if r.get("k_by_gain")}
+    if not by:
+        return None
+    return plot_k_vs_gain(by, path, title=f"k against the gain seen: {_title(result)}")
 
 
 def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
@@ -754,7 +811,14 @@ def run_frontier(
     need_pi3 = "drl" in plan.strategies
     artifacts = artifact_versions(settings, need_pi3=need_pi3)
     store = RecordStore(out_dir)
-    store.check_run(run_fingerprint(settings, artifacts), resume=resume)
+    set_aside = store.check_run(
+        run_fingerprint(settings, artifacts),
+        resume=resume,
+        pi3_artifact=settings.edge.policy_artifacts["pi3"],
+        reads_pi3=lambda name: bool(make_strategy(name, settings).needs_pi3),
+    )
+    if set_aside:
+        log.info("another pi3: the records of %s were set aside and run again", set_aside)
     if not resume:
         store.clear(plan.strategies)
     # ``full`` is fixed:k_max by construction (the same strategy, the same episodes): when both
@@ -791,6 +855,7 @@ def run_frontier(
         "n_boot": n_boot,
         "wilson_z": 1.96,
         "aliases": aliases,
+        "records_set_aside": set_aside,
         **(meta or {}),
     }
     records = store.load()

@@ -123,12 +123,17 @@ class EpisodeStats:
     # frames' max T_up and the box-to-zone distance after its commands ran), without terminal
     # bonuses or shaping: the per-episode figure the frontier compares strategies on
     r3_per_step: float
+    # per-slot traces (``run_episode(record_k=True)``), per role: the k each slot was sent with,
+    # and the gain the edge read for that slot's frame (``observed_gain_db``: what pi3 saw when
+    # it chose the next slot's k, so k_trace[t + 1] answers gain_trace[t])
     k_trace: dict[str, list[int]] = field(default_factory=dict)
+    gain_trace: dict[str, list[float]] = field(default_factory=dict)
     stale_commands: int = 0  # commands the world discarded: older slot than the one in force
 
     def summary(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         d.pop("k_trace")
+        d.pop("gain_trace")
         return d
 
 
@@ -470,6 +475,7 @@ class InProcessPair:
             scan=encode,
         )
         ks: dict[str, list[int]] = {r: [] for r in ROLES}
+        seen: dict[str, list[float]] = {r: [] for r in ROLES}
         tups: list[float] = []
         bits: list[int] = []
         r3s: list[float] = []
@@ -477,6 +483,7 @@ class InProcessPair:
         while outcome is None:
             for r in ROLES:
                 ks[r].append(frames.k[r])
+                seen[r].append(observed_gain_db(frames.gain_db[r]))
             tups.append(max(frames.t_up_s.values()))
             bits.append(sum(frames.bits.values()))
             if expert is not None and not strategy.needs_pi3:
@@ -518,6 +525,7 @@ class InProcessPair:
             wall_s=round(time.perf_counter() - t0, 3),
             r3_per_step=float(np.mean(r3s)),
             k_trace=ks if record_k else {},
+            gain_trace=seen if record_k else {},
             stale_commands=sum(self.world.stale_commands.values()),
         )
 

@@ -84,6 +84,11 @@ def frontier_command(
     png: Path | None = typer.Option(
         None, "--png", help="the plot (default <out-dir>/frontier.png)"
     ),
+    k_gain_png: Path | None = typer.Option(
+        None,
+        "--k-gain-png",
+        help="plot k sent against the gain seen, per role, for the adaptive strategies",
+    ),
     n_boot: int = typer.Option(10_000, "--n-boot", min=100, help="bootstrap resamples"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar"),
     from_json: list[Path] = typer.Option(
@@ -109,6 +114,7 @@ def frontier_command(
         canonical_strategies,
         default_strategies,
         plot_frontier,
+        plot_k_gain,
         run_frontier,
     )
     from ugv_client.artifacts_loader import ModelArtifactError
@@ -175,6 +181,12 @@ def frontier_command(
         fail(str(exc))
     png_path = plot_frontier(result, png or Path(out) / "frontier.png")
     result["settings"]["png"] = str(png_path)
+    if k_gain_png is not None:
+        drawn = plot_k_gain(result, k_gain_png)
+        if drawn is None:
+            typer.echo("--k-gain-png: no adaptive strategy's records carry k and gain", err=True)
+        else:
+            result["settings"]["k_gain_png"] = str(drawn)
     _echo_summary(result)
     kept = str(Path(out) / "frontier.json")  # beside the records it was assembled from
     write_json(result, kept)

@@ -201,6 +201,29 @@ def test_resume_skips_recorded_pairs(tmp_path: Path) -> None:
     assert store.load() == {}
 
 
+def test_a_retrained_pi3_reruns_only_the_strategies_that_read_it(tmp_path: Path) -> None:
+    store = RecordStore(tmp_path / "run")
+    arts = {"pi1": "a", "pi2": "b", "pi3": "old0000000"}
+    run = {"settings_sha256": "x", "artifacts_sha256": arts}
+    store.check_run(run, resume=True)
+    store.append(rec("fixed:8", 1, True, 5.0, -0.1))
+    store.append(rec("drl", 1, True, 5.0, -0.1))
+    retrained = {**run, "artifacts_sha256": {**arts, "pi3": "new1111111"}}
+    assert store.check_run(retrained, resume=True) == ["drl"]
+    assert set(store.load()) == {"fixed:8"}  # drl runs again, fixed:8 did not read pi3
+    assert (tmp_path / "run" / "drl.jsonl.pi3-old00000").exists()
+    # a run that loads no pi3 keeps the recorded one's hash for the drl records
+    store.append(rec("drl", 1, True, 5.0, -0.1))
+    no_pi3 = {**run, "artifacts_sha256": {"pi1": "a", "pi2": "b"}}
+    assert store.check_run(no_pi3, resume=True) == []
+    kept = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert kept["artifacts_sha256"]["pi3"] == "new1111111"
+    assert set(store.load()) == {"fixed:8", "drl"}
+    # any other artifact changed is still refused
+    with pytest.raises(FrontierError, match="artifacts_sha256"):
+        store.check_run({**retrained, "artifacts_sha256": {**arts, "pi1": "z"}}, resume=True)
+
+
 def test_strategy_names_are_canonical() -> None:
     s = Settings()
     assert canonical_strategies([" FIXED:8", "budget", "drl"], s, budget_ms=(5.0, 20.0)) == [
@@ -317,6 +340,8 @@ def test_tiny_real_frontier_run(tmp_path: Path) -> None:
         str(out_dir),
         "--json",
         str(tmp_path / "frontier.json"),
+        "--k-gain-png",
+        str(tmp_path / "k_gain.png"),
     ]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
@@ -331,6 +356,12 @@ def test_tiny_real_frontier_run(tmp_path: Path) -> None:
     assert (out_dir / "frontier.png").stat().st_size > 0
     lines = (out_dir / "drl.jsonl").read_text().splitlines()
     assert len(lines) == 2
+    # adaptive strategies carry k against the gain seen (19 pairs per 20-slot episode); a
+    # fixed k does not need it
+    assert sum(sum(json.loads(x)["k_by_gain"]["front"]["n"]) for x in lines) == 2 * 19
+    assert "k_by_gain" not in json.loads((out_dir / "fixed_8.jsonl").read_text().splitlines()[0])
+    assert "k_by_gain" not in out["strategies"][0] and out["strategies"][1]["k_by_gain"]
+    assert (tmp_path / "k_gain.png").stat().st_size > 0
     again = CliRunner().invoke(app, args)  # resumed: both pairs recorded, nothing runs again
     assert again.exit_code == 0, again.output
     assert (out_dir / "drl.jsonl").read_text().splitlines() == lines
