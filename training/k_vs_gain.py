@@ -146,7 +146,7 @@ def plot_k_vs_gain(
                 x, y, yerr=[y - lo, hi - y], fmt="o-", color=f"C{i}", capsize=3, label=label
             )
         ax.set_title(f"{r} UGV")
-        ax.set_xlabel("gain the edge saw at slot t [dB] (bins of %g dB)" % GAIN_BIN_DB)
+        ax.set_xlabel(f"gain the edge saw at slot t [dB] (bins of {GAIN_BIN_DB:g} dB)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     axes[0].set_ylabel("k sent at slot t + 1 (mean, 95% CI over episodes)")
