@@ -1,7 +1,14 @@
 """The paper's Table I: pi3 trained per (w6, w7), each evaluated on evaluation seeds.
 
 Each setting trains its own pi3 (training/phase2.py, resumable, its own run dir) with pi1*, pi2*
-frozen, then evaluates the best validation checkpoint through the InProcessPair.
+frozen, from the same start: the phase-2 settings of the main run (``settings.phase2``: its
+steps, seed and hyperparameters) with only w6 and w7 changed. Each then evaluates the best
+validation checkpoint through the InProcessPair on the first N evaluation seeds, the same seeds
+for every setting (paired), and reports the frontier's figures (``training.frontier.
+summarize_strategy``: success with its Wilson interval, slot-weighted k, mean max T_up, r3 per
+step with a bootstrap interval) plus bootstrap intervals of the per-episode mean k. A finished
+setting (``summary.json`` and ``eval.json`` in its run dir) is never run again, so the sweep
+resumes setting by setting.
 """
 
 from __future__ import annotations
@@ -11,11 +18,40 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from training.evaluate import EvalSpec, evaluate
 from training.phase2 import Phase2Config, train_phase2
 from ugvedge.config import Settings
+from ugvedge.stats import bootstrap_mean_ci
 
 WEIGHTS = ((0.99, 0.01), (0.9, 0.1), (0.8, 0.2), (0.7, 0.3), (0.6, 0.4), (0.5, 0.5))
+
+
+def setting_dir(runs_dir: Path, w6: float, w7: float) -> Path:
+    return Path(runs_dir) / f"w6_{w6:g}_w7_{w7:g}"
+
+
+def setting_row(
+    w6: float, w7: float, summary: dict[str, Any], per_episode: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """One Table I column from a setting's training summary and its evaluation episodes."""
+    from training.frontier import summarize_strategy
+
+    recs = [{"strategy": "drl", **e} for e in per_episode]
+    row = summarize_strategy("drl", recs, n_boot=10_000, boot_seed=0)
+    for role in ("front", "rear"):
+        row[f"k_{role}_ci95"] = list(
+            bootstrap_mean_ci([float(e[f"mean_k_{role}"]) for e in per_episode], seed=0)
+        )
+    return {
+        "w6": w6,
+        "w7": w7,
+        **row,
+        "train_steps": int(summary["timesteps"]),
+        "train_wall_s": round(float(summary["wall_s"]), 1),
+        "pi3": str(summary["best"]),
+    }
 
 
 def run_sweep(
@@ -32,7 +68,7 @@ def run_sweep(
     rows = []
     seeds = list(settings.seeds.range("evaluation"))[:eval_episodes]
     for w6, w7 in weights:
-        rd = Path(runs_dir) / f"w6_{w6:g}_w7_{w7:g}"
+        rd = setting_dir(runs_dir, w6, w7)
         cfg = replace(base, w6=w6, w7=w7)
         done = rd / "summary.json"
         if resume and done.exists():
@@ -40,9 +76,8 @@ def run_sweep(
         else:
             summary = train_phase2(settings, rd, cfg, resume=resume)
         ev_path = rd / "eval.json"
-        if resume and ev_path.exists():
-            ev = json.loads(ev_path.read_text())
-        else:
+        ev = json.loads(ev_path.read_text()) if resume and ev_path.exists() else None
+        if ev is None or len(ev.get("per_episode", [])) != len(seeds):
             spec = EvalSpec(
                 settings_json=settings.model_dump_json(),
                 strategy="drl",
@@ -53,52 +88,74 @@ def run_sweep(
                 untrained=cfg.untrained,
             )
             ev = evaluate(spec, seeds, workers=workers)
-            ev.update(
-                w6=w6,
-                w7=w7,
-                train_steps=summary["timesteps"],
-                train_wall_s=round(float(summary["wall_s"]), 1),
-            )
             ev_path.write_text(json.dumps(ev, indent=2))
-        rows.append({k: v for k, v in ev.items() if k != "per_episode"})
+        rows.append(setting_row(w6, w7, summary, ev["per_episode"]))
     return rows
 
 
+def _pct(r: dict[str, Any]) -> str:
+    return f"{100 * r['success_rate']:.0f} ({100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f})"
+
+
+def _k(r: dict[str, Any], role: str) -> str:
+    lo, hi = r[f"k_{role}_ci95"]
+    return f"{r[f'mean_k_{role}']:.1f} ({lo:.1f}-{hi:.1f})"
+
+
 def table_markdown(rows: list[dict[str, Any]]) -> str:
+    """The paper's layout (one column per setting), each figure with its 95% interval."""
     cols = " | ".join(f"{r['w6']:g}" for r in rows)
     lines = [
         f"| w6 | {cols} |",
         "|---|" + "---|" * len(rows),
         "| w7 | " + " | ".join(f"{r['w7']:g}" for r in rows) + " |",
-        "| success rate (%) | " + " | ".join(f"{100 * r['success_rate']:.0f}" for r in rows) + " |",
-        "| 95% CI (%) | "
-        + " | ".join(f"{100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}" for r in rows)
+        "| success % (95% CI) | " + " | ".join(_pct(r) for r in rows) + " |",
+        "| average k^f (95% CI) | " + " | ".join(_k(r, "front") for r in rows) + " |",
+        "| average k^r (95% CI) | " + " | ".join(_k(r, "rear") for r in rows) + " |",
+        "| mean max T_up (ms) | " + " | ".join(f"{r['mean_max_t_up_ms']:.2f}" for r in rows) + " |",
+        "| r3 per step (95% CI) | "
+        + " | ".join(
+            f"{r['r3_per_step']:.4f} ({r['r3_ci95'][0]:.4f}-{r['r3_ci95'][1]:.4f})" for r in rows
+        )
         + " |",
-        "| average k^f | " + " | ".join(f"{r['mean_k_front']:.1f}" for r in rows) + " |",
-        "| average k^r | " + " | ".join(f"{r['mean_k_rear']:.1f}" for r in rows) + " |",
-        "| mean T_up (ms) | " + " | ".join(f"{r['mean_t_up_ms']:.1f}" for r in rows) + " |",
+        "| episodes | " + " | ".join(str(r["episodes"]) for r in rows) + " |",
         "| pi3 train steps | " + " | ".join(str(r["train_steps"]) for r in rows) + " |",
     ]
     return "\n".join(lines) + "\n"
 
 
 def table_plot(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Success (Wilson 95%) and mean k per UGV (bootstrap 95%) against w7, one panel each."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = [r["w6"] for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    ax.plot(x, [100 * r["success_rate"] for r in rows], "o-", color="C0", label="success %")
-    ax.set_xlabel("w6 (w7 = 1 - w6)")
-    ax.set_ylabel("success rate (%)", color="C0")
-    ax2 = ax.twinx()
-    ax2.plot(x, [r["mean_k_front"] for r in rows], "s--", color="C3", label="k^f")
-    ax2.plot(x, [r["mean_k_rear"] for r in rows], "^--", color="C4", label="k^r")
-    ax2.set_ylabel("mean k")
-    ax2.legend(fontsize=8, loc="center left")
-    ax.set_title("Table I: weight sweep (evaluation seeds)", fontsize=9)
+    x = np.asarray([r["w7"] for r in rows])
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    sr = np.asarray([100 * r["success_rate"] for r in rows])
+    ax.errorbar(
+        x,
+        sr,
+        yerr=[sr - [100 * r["ci95"][0] for r in rows], [100 * r["ci95"][1] for r in rows] - sr],
+        fmt="o-",
+        color="C0",
+        capsize=3,
+    )
+    ax.set_xlabel("w7 (latency weight; w6 = 1 - w7)")
+    ax.set_ylabel("success rate (%), Wilson 95% CI")
+    ax.grid(alpha=0.3)
+    for role, fmt, c in (("front", "s--", "C3"), ("rear", "^--", "C4")):
+        y = np.asarray([r[f"mean_k_{role}"] for r in rows])
+        lo = np.asarray([r[f"k_{role}_ci95"][0] for r in rows])
+        hi = np.asarray([r[f"k_{role}_ci95"][1] for r in rows])
+        ax2.errorbar(x, y, yerr=[y - lo, hi - y], fmt=fmt, color=c, capsize=3, label=f"k^{role[0]}")
+    ax2.set_xlabel("w7")
+    ax2.set_ylabel("mean k per UGV, bootstrap 95% CI")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    n = rows[0]["episodes"] if rows else 0
+    fig.suptitle(f"Table I: one pi3 per (w6, w7), {n} paired evaluation episodes each", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -11,14 +11,32 @@ import typer
 from ugvedge_cli.common import fail, settings_from, write_json
 
 
+def _weight_pairs(text: str) -> tuple[tuple[float, float], ...]:
+    out = []
+    for item in (x.strip() for x in text.split(",")):
+        try:
+            w6, w7 = (float(v) for v in item.split(":"))
+        except ValueError:
+            fail(f"--weights: {item!r} is not w6:w7 (e.g. 0.8:0.2)")
+        if w6 < 0 or w7 < 0:
+            fail(f"--weights: {item!r}: weights must be >= 0")
+        out.append((w6, w7))
+    return tuple(out)
+
+
 def sweep_command(
     ctx: typer.Context,
-    steps: Annotated[int, typer.Option("--steps", min=1, help="pi3 PPO steps per setting")] = 8192,
-    episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, help="eval episodes")] = 30,
-    preset: Annotated[str, typer.Option("--lidar-preset")] = "light",
+    steps: Annotated[
+        int | None,
+        typer.Option("--steps", min=1, help="pi3 PPO steps per setting (default: phase2.steps)"),
+    ] = None,
+    episodes: Annotated[
+        int, typer.Option("--episodes", "-n", min=1, help="paired evaluation episodes")
+    ] = 50,
+    preset: Annotated[str | None, typer.Option("--lidar-preset")] = None,
     eval_preset: Annotated[str | None, typer.Option("--eval-lidar-preset")] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1)] = 2,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="evaluation workers")] = 2,
+    seed: Annotated[int | None, typer.Option("--seed", help="default: phase2.seed")] = None,
     runs_dir: Annotated[Path, typer.Option("--runs-dir")] = Path("runs/sweep"),
     resume: Annotated[bool, typer.Option("--resume")] = False,
     pi1: Annotated[str | None, typer.Option("--pi1")] = None,
@@ -27,11 +45,20 @@ def sweep_command(
         str | None,
         typer.Option("--init-from", help="warm-start every setting from this pi3 zip"),
     ] = None,
+    weights: Annotated[
+        str | None,
+        typer.Option(
+            "--weights", help="w6:w7 pairs, comma-separated (default: the paper's six settings)"
+        ),
+    ] = None,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
-    """Train pi3 for each (w6, w7) of the paper's Table I, evaluate each, write the table."""
+    """Train pi3 for each (w6, w7) of the paper's Table I, evaluate each, write the table.
+
+    Every setting is a phase-2 run with the settings of the main one (settings.phase2, e.g.
+    `--set phase2.gamma=0.97`), only w6 and w7 changed."""
     from training.phase2 import Phase2Config
-    from training.sweep import run_sweep, table_markdown, table_plot
+    from training.sweep import WEIGHTS, run_sweep, table_markdown, table_plot
     from ugvedge.artifacts import ArtifactError, ArtifactStore
 
     s = settings_from(ctx)
@@ -41,39 +68,37 @@ def sweep_command(
         p2 = pi2 or str(store.path(s.edge.policy_artifacts["pi2"]))
     except ArtifactError as exc:
         fail(f"the sweep needs pi1/pi2: {exc}")
-    base = Phase2Config(
-        seed=seed,
-        total_steps=steps,
-        n_envs=workers,
-        n_steps=256,
-        batch_size=256,
-        checkpoint_every=512,
-        eval_every=0,
-        lidar_preset=preset,
-        pi1_path=p1,
-        pi2_path=p2,
-        init_from=init_from or "",
-    )
+    over: dict[str, object] = {"pi1_path": p1, "pi2_path": p2, "init_from": init_from or ""}
+    if steps is not None:
+        over["total_steps"] = steps
+    if seed is not None:
+        over["seed"] = seed
+    if preset is not None:
+        over["lidar_preset"] = preset
+    base = Phase2Config.from_settings(s.phase2, **over)
+    pairs = WEIGHTS if weights is None else _weight_pairs(weights)
     rows = run_sweep(
         s,
         runs_dir,
         base,
         eval_episodes=episodes,
-        eval_preset=eval_preset or preset,
+        eval_preset=eval_preset or base.lidar_preset,
         workers=workers,
         resume=resume,
+        weights=pairs,
     )
     docs = Path(s.paths.docs_dir)
     docs.mkdir(parents=True, exist_ok=True)
     md = table_markdown(rows)
     start = (
-        f"fine-tuned from `{init_from}` (the main w6 = 0.8, w7 = 0.2 run)"
+        f"fine-tuned from `{init_from}`"
         if init_from
-        else "trained from scratch"
+        else f"trained from scratch (seed {base.seed}, the same start for every setting)"
     )
     note = (
-        f"pi3 {start}, {steps} PPO steps per setting (shorter than the main run), LiDAR "
-        f"{preset}; evaluated on the first {episodes} evaluation seeds.\n\n"
+        f"pi3 {start}, {base.total_steps} PPO steps per setting, gamma {base.gamma:g}, GAE "
+        f"lambda {base.gae_lambda:g}, channel {s.channel.mode}, LiDAR {base.lidar_preset}; "
+        f"evaluated on the first {episodes} evaluation seeds (the same for every setting).\n\n"
     )
     (docs / "table1.md").write_text("# Table I (weight sweep)\n\n" + note + md)
     (docs / "table1.json").write_text(json.dumps(rows, indent=2))

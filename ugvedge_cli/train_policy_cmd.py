@@ -27,6 +27,12 @@ from ugvedge_cli.settings_flags import settings_flags
 from ugvedge_cli.train_cmd import _command_line, app
 
 
+def _sha256(path: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def _register(settings: Any, pi: str, src: Path, meta: dict[str, Any]) -> str:
     from edge_service.policies import POLICY_KIND, load_ppo
     from ugvedge.artifacts import ArtifactStore
@@ -173,6 +179,10 @@ def run_phase2(
             "w6": p.w6,
             "w7": p.w7,
             "coherence_slots": p.coherence_slots,
+            "channel_mode": settings.channel.mode,
+            "ray_caster": settings.sim.lidar_backend,
+            # the frozen pi1/pi2 of its episodes: a pi3 answers for the controllers it saw
+            "frozen_sha256": {"pi1": _sha256(p1), "pi2": _sha256(p2)},
             "ppo": {
                 k: getattr(cfg, k)
                 for k in ("head", "gamma", "gae_lambda", "ent_coef", "n_epochs", "n_steps")
