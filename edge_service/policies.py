@@ -23,6 +23,7 @@ import torch
 
 from ugvedge.artifacts import ArtifactError, ArtifactStore
 from ugvedge.spaces import POLICY_SPACES, k_from_action
+from ugvedge.k_policy import SmoothKPolicy, median_k_index
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +167,9 @@ class ActorForward:
             if len(set(dist.action_dims)) == 1:  # equal sizes: one argmax over a reshaped view
                 self.mode = "grid_argmax"
                 self.grid = (len(dist.action_dims), int(dist.action_dims[0]))
+            if isinstance(policy, SmoothKPolicy):  # ordinal k: the median (ugvedge.k_policy)
+                self.mode = "grid_median"
+                self.grid = (policy.action_net.dims, policy.action_net.n)
         space = model.action_space
         self.clip = (space.low, space.high) if isinstance(space, gym.spaces.Box) else None
         self.ops: list[Any] | None = None
@@ -210,6 +214,8 @@ class ActorForward:
                     actions = out.numpy()
                 elif self.mode == "argmax":
                     actions = out.argmax(dim=1).numpy()
+                elif self.mode == "grid_median":
+                    actions = median_k_index(out, *self.grid).numpy()
                 elif self.mode == "grid_argmax":  # first maximum on ties, as numpy's argmax
                     actions = out.reshape(out.shape[0], *self.grid).argmax(dim=2).numpy()
                 else:

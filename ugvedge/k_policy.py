@@ -6,7 +6,12 @@ of r3 is small and smooth in k, so that head random-walks (the first pi3 run: me
 after 24k steps). Here each UGV's logits are a linear function of the actor latent through a
 fixed basis over k: Legendre polynomials (global trends, e.g. "smaller k is cheaper" in one
 coefficient) plus Gaussian bumps (local preferences). The action space, the distribution
-(MultiCategorical) and the serving path (``policy.action_net`` -> argmax) are unchanged.
+(MultiCategorical) and the serving path (``policy.action_net``) are unchanged.
+
+k is ordinal, so the deterministic k (validation, the edge) is each UGV's distribution median
+(``median_k_index``), not its argmax: a broad distribution with a slight tilt and a few bumps
+has its argmax at whichever bump or end is marginally highest (k = 1 one moment, 127 the next),
+while its median moves smoothly with the observation. Sampling (training) is unchanged.
 
 Lives in ``ugvedge`` because both training and the edge unpickle models that reference it.
 """
@@ -31,6 +36,14 @@ def k_basis(n: int, n_poly: int = 4, n_bumps: int = 12) -> np.ndarray:
     cols += [np.exp(-0.5 * ((t - c) / width) ** 2) for c in centres]
     b = np.stack(cols, axis=1)
     return (b / np.abs(b).max(axis=0, keepdims=True)).astype(np.float32)
+
+
+def median_k_index(logits: torch.Tensor, dims: int, n: int) -> torch.Tensor:
+    """(B, dims * n) logits of ``dims`` categoricals over n ordered choices -> (B, dims) int64:
+    per categorical the smallest index whose cumulative probability reaches 1/2."""
+    probs = torch.softmax(logits.reshape(logits.shape[0], dims, n), dim=-1)
+    below = (torch.cumsum(probs, dim=-1) < 0.5).sum(dim=-1)
+    return below.clamp(max=n - 1).to(torch.int64)
 
 
 class SmoothLogits(nn.Module):
@@ -71,6 +84,14 @@ class SmoothKPolicy(ActorCriticPolicy):
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
+
+    def _predict(self, observation: Any, deterministic: bool = False) -> torch.Tensor:
+        """Sampled actions as SB3 draws them; deterministic ones are the medians."""
+        if not deterministic:
+            return super()._predict(observation, deterministic=False)
+        features = self.extract_features(observation, self.pi_features_extractor)
+        logits = self.action_net(self.mlp_extractor.forward_actor(features))
+        return median_k_index(logits, self.action_net.dims, self.action_net.n)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -10,7 +10,7 @@ import torch
 from stable_baselines3 import PPO
 
 from edge_service.policies import deterministic_action
-from ugvedge.k_policy import SmoothKPolicy, SmoothLogits, k_basis
+from ugvedge.k_policy import SmoothKPolicy, SmoothLogits, k_basis, median_k_index
 from ugvedge.spaces import k_action_space, k_observation_space
 
 
@@ -63,3 +63,33 @@ def test_starts_near_uniform_learns_small_k_and_round_trips(tmp_path: Path) -> N
     pred, _ = back.predict(obs.numpy(), deterministic=True)
     assert np.array_equal(pred, deterministic_action(back, obs))
     assert np.array_equal(pred, acts)
+
+
+def test_deterministic_k_is_the_median_not_the_argmax() -> None:
+    # a broad distribution with one slightly higher end: the argmax sits at that end, the
+    # median in the middle, where the mass is
+    n = 127
+    logits = torch.zeros(1, 2 * n)
+    logits[0, 0] = 0.5  # front: k index 0 marginally most likely
+    logits[0, n + 100 :] = 3.0  # rear: the mass lies in 100..126
+    idx = median_k_index(logits, 2, n)
+    assert logits[0, :n].argmax().item() == 0
+    assert 55 <= idx[0, 0].item() <= 70  # ~uniform: the middle
+    assert 100 <= idx[0, 1].item() <= 126
+    # the cumulative rule: smallest index whose cumulative probability reaches 1/2
+    one = torch.full((1, 3), -1e9)
+    one[0, 1] = 0.0
+    assert median_k_index(one, 1, 3).tolist() == [[1]]
+
+
+def test_predict_and_the_edge_path_both_serve_the_median(tmp_path: Path) -> None:
+    env = _KEnv()
+    env.reset(seed=1)
+    model = PPO(SmoothKPolicy, env, n_steps=64, batch_size=64, seed=1, device="cpu")
+    obs = torch.from_numpy(np.stack([env.observation_space.sample() for _ in range(5)]))
+    with torch.no_grad():
+        logits = model.policy.action_net(model.policy.mlp_extractor.forward_actor(obs))
+    want = median_k_index(logits, 2, 127).numpy()
+    pred, _ = model.predict(obs.numpy(), deterministic=True)
+    assert np.array_equal(pred, want)
+    assert np.array_equal(deterministic_action(model, obs), want)
