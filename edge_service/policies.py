@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from ugvedge.artifacts import ArtifactError, ArtifactStore
-from ugvedge.spaces import POLICY_SPACES, k_from_action
 from ugvedge.k_policy import SmoothKPolicy, median_k_index
+from ugvedge.spaces import POLICY_SPACES, k_from_action
 
 log = logging.getLogger(__name__)
 
