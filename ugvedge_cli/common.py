@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Any, NoReturn
@@ -64,3 +65,20 @@ def fail(message: str, code: int = 2) -> NoReturn:
     """Print a clear error to stderr and exit with ``code``."""
     typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
     raise typer.Exit(code)
+
+
+def _sigterm_exit(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def exit_cleanly_on_sigterm(ctx: typer.Context) -> None:
+    """For commands that start processes: SIGTERM raises SystemExit(143) in the main thread
+    instead of ending the process at once, so their ``with``/``finally`` blocks stop what they
+    started (a ``Launcher``'s servers) and multiprocessing's exit handler ends the daemonic
+    workers (load generators); the previous handler is back when the command's context closes."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    previous = signal.signal(signal.SIGTERM, _sigterm_exit)
+    ctx.call_on_close(lambda: signal.signal(signal.SIGTERM, previous))

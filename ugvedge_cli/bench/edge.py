@@ -91,7 +91,7 @@ from ugvedge.stats import quantile
 from ugvedge_cli import load_options as lo
 from ugvedge_cli.bench import app
 from ugvedge_cli.bench.echo import start_echo
-from ugvedge_cli.common import fail, settings_from, write_json
+from ugvedge_cli.common import exit_cleanly_on_sigterm, fail, settings_from, write_json
 from ugvedge_cli.stack import Launcher, StackError, global_options
 
 TARGET_P99_MS = 20.0
@@ -786,6 +786,7 @@ def bench_edge(
     Run: mode, strategy, policies_trained, models, edge_settings, cpus, loadavg_1m; --compare
     nests the unbatched run under unbatched. Details: ugvedge_cli/bench/edge.py, docs/EDGE.md
     "Benchmark"."""
+    exit_cleanly_on_sigterm(ctx)  # a killed benchmark stops its edges and load generators
     edge_set = edge_set or []
     settings = settings_from(ctx)
     logging.getLogger("httpx").setLevel(logging.WARNING)
