@@ -146,6 +146,7 @@ def run_phase2(
     pi1: str | None,
     pi2: str | None,
     untrained: bool,
+    init_from: str | None = None,
 ) -> dict[str, Any]:
     from training.phase2 import Phase2Config, train_phase2
     from ugvedge.artifacts import ArtifactError, ArtifactStore
@@ -158,7 +159,9 @@ def run_phase2(
     except ArtifactError as exc:
         fail(f"phase 2 needs pi1/pi2: {exc} (run `ugvedge train phase1` or pass --pi1/--pi2)")
     p = settings.phase2
-    cfg = Phase2Config.from_settings(p, pi1_path=p1, pi2_path=p2, untrained=untrained)
+    cfg = Phase2Config.from_settings(
+        p, pi1_path=p1, pi2_path=p2, untrained=untrained, init_from=init_from or ""
+    )
     try:
         summary = train_phase2(settings, run_dir, cfg, resume=resume)
     except (RuntimeError, ValueError) as exc:
@@ -179,6 +182,9 @@ def run_phase2(
             "w6": p.w6,
             "w7": p.w7,
             "coherence_slots": p.coherence_slots,
+            "init_from": (
+                {"path": init_from, "sha256": _sha256(init_from)} if init_from else "scratch"
+            ),
             "channel_mode": settings.channel.mode,
             "ray_caster": settings.sim.lidar_backend,
             # the frozen pi1/pi2 of its episodes: a pi3 answers for the controllers it saw
@@ -204,11 +210,17 @@ def train_phase2_cmd(
     run_dir: Annotated[Path, typer.Option("--run-dir")] = Path("runs/phase2"),
     resume: Annotated[bool, typer.Option("--resume")] = False,
     register: Annotated[bool, typer.Option("--register/--no-register")] = True,
+    init_from: Annotated[
+        str | None,
+        typer.Option("--init-from", help="start from this pi3 zip's weights (a fine-tune)"),
+    ] = None,
     untrained: Untrained = False,
     json_path: Annotated[str | None, typer.Option("--json")] = None,
 ) -> None:
     """Phase 2: pi3 (SB3 PPO, MultiDiscrete [127, 127]) with pi1*, pi2* frozen; r3 with w6, w7.
     A killed run continues with the same flags plus --resume."""
+    if init_from is not None and not Path(init_from).is_file():
+        fail(f"--init-from {init_from}: no such file")
     out = run_phase2(
         ctx,
         settings_from(ctx, **settings_overrides),
@@ -218,6 +230,7 @@ def train_phase2_cmd(
         pi1=pi1,
         pi2=pi2,
         untrained=untrained,
+        init_from=init_from,
     )
     typer.echo(f"phase2: {out['timesteps']} steps, {out['episodes']} episodes", err=True)
     write_json(out, json_path)
