@@ -120,6 +120,13 @@ def test_phase1_then_phase2_smoke_with_resume(tmp_path: Path) -> None:
     assert s3["timesteps"] == 64 and s3["val"] == s2["val"]
     rows = _rows(p2 / "episodes.csv")
     assert rows and all(1 <= float(r["mean_k_front"]) <= 127 for r in rows)
+    # a fine-tune starts from another pi3's weights; a missing start is a clear error
+    ft = [*base2[:-1], str(tmp_path / "p3"), "--steps", "16", "--eval-every", "0"]
+    res = run.invoke(app, [*ft, "--init-from", str(tmp_path / "none.zip")])
+    assert res.exit_code == 2 and "no such file" in res.output
+    res = run.invoke(app, [*ft, "--init-from", str(p2 / "best.zip")])
+    assert res.exit_code == 0, res.output
+    load_ppo("pi3", tmp_path / "p3" / "best.zip")
 
 
 def test_phase2_needs_control_policies(tmp_path: Path) -> None:
