@@ -178,6 +178,8 @@ def run_phase2(
             "method": "PPO on KSelect-v0 with pi1*, pi2* frozen (phase 2)",
             "lidar_preset": p.lidar_preset,
             "steps": int(summary["timesteps"]),
+            # the shipped weights: the validation checkpoint chosen (best.zip), not the last
+            "checkpoint_timestep": best_val["timestep"] if best_val else int(summary["timesteps"]),
             "wall_s": round(float(summary["wall_s"]), 1),
             "w6": p.w6,
             "w7": p.w7,
