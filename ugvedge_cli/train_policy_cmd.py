@@ -291,6 +291,36 @@ def train_all_cmd(
 _VAL_FIELDS = ("val_episodes", "val_strategies", "val_workers")
 
 
+def _validation_settings(settings: Any) -> dict[str, Any]:
+    """What a phase-1 validation's outcomes depend on (not its worker count)."""
+    p = settings.phase1_ppo
+    return {
+        "episodes_per_strategy": p.val_episodes,
+        "strategies": list(p.val_strategies),
+        "lidar_preset": p.lidar_preset,
+    }
+
+
+def _same_validation(
+    old: dict[str, Any],
+    saved: Path,
+    candidates: dict[str, dict[str, str]],
+    hashes: dict[str, dict[str, str]],
+    settings: Any,
+) -> bool:
+    """Whether a saved validation holds these candidates under these settings: the same files
+    (by sha256 where it recorded them, else by path and not modified since it was written)."""
+    if {k: old.get(k) for k in _validation_settings(settings)} != _validation_settings(settings):
+        return False
+    got = {n: c.get("paths") for n, c in old.get("candidates", {}).items()}
+    if got != candidates:
+        return False
+    if "sha256" in old:
+        return bool(old["sha256"] == hashes)
+    written = saved.stat().st_mtime
+    return all(Path(p).stat().st_mtime < written for c in candidates.values() for p in c.values())
+
+
 def _registered_pair_paths(settings: Any) -> dict[str, str]:
     from ugvedge.artifacts import ArtifactError, ArtifactStore
 
@@ -408,6 +438,14 @@ def validate_phase1_ppo_cmd(
     force: Annotated[
         bool, typer.Option("--force", help="--promote even if the baseline validates better")
     ] = False,
+    reuse_validation: Annotated[
+        bool,
+        typer.Option(
+            "--reuse-validation",
+            help="take <run-dir>/validation.json instead of validating again, if it holds the "
+            "same baseline and candidate files (sha256) under the same validation settings",
+        ),
+    ] = False,
     untrained: Untrained = False,
     json_path: Annotated[str | None, typer.Option("--json", help="validation JSON")] = None,
 ) -> None:
@@ -439,10 +477,25 @@ def validate_phase1_ppo_cmd(
         name = rd.name if rd.name not in candidates else str(rd)
         candidates[name] = {pi: str(final / f"{pi}.zip") for pi in ("pi1", "pi2")}
         states[name] = json.loads((rd / "summary.json").read_text())
-    try:
-        result = validate_phase1(settings, candidates, untrained=untrained)
-    except (RuntimeError, ValueError) as exc:
-        fail(str(exc))
+    hashes = {n: {pi: _sha256(p) for pi, p in c.items()} for n, c in candidates.items()}
+    result = None
+    if reuse_validation:
+        saved = run_dirs[0] / "validation.json"
+        if len(run_dirs) != 1 or not saved.exists():
+            fail("--reuse-validation needs one --run-dir with a validation.json")
+        old = json.loads(saved.read_text())
+        if not _same_validation(old, saved, candidates, hashes, settings):
+            fail(
+                f"{saved} was made with other files or validation settings: validate again "
+                "(without --reuse-validation)"
+            )
+        result = old
+    if result is None:
+        try:
+            result = validate_phase1(settings, candidates, untrained=untrained)
+        except (RuntimeError, ValueError) as exc:
+            fail(str(exc))
+        result["sha256"] = hashes
     for rd in run_dirs:
         (rd / "validation.json").write_text(json.dumps(result, indent=2))
     for name, c in result["candidates"].items():

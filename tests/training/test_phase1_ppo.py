@@ -332,6 +332,16 @@ def test_cli_train_validate_and_figures(tmp_path: Path, students: dict[str, str]
     res = cli.invoke(app, [*val, "--promote"])
     assert res.exit_code == 2 and "never registered" in res.output
     assert not (tmp_path / "models").exists()
+    # the saved validation is reused only for the same files and validation settings
+    res = cli.invoke(app, [*val, "--reuse-validation", "--json", str(tmp_path / "r.json")])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "r.json").read_text()) == v
+    res = cli.invoke(app, [*val[:-6], "--val-episodes", "3", "--reuse-validation"])
+    assert res.exit_code == 2 and "validate again" in res.output
+    final_pi1 = run / "final" / "pi1.zip"
+    final_pi1.write_bytes(final_pi1.read_bytes() + b"\0")  # another file at the same path
+    res = cli.invoke(app, [*val, "--reuse-validation"])
+    assert res.exit_code == 2 and "validate again" in res.output
 
     written = make_figures([run], [], [], tmp_path / "docs")
     assert {"fig4a_reward_pi1.png", "fig4b_reward_pi2.png"} <= set(written)
