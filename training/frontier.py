@@ -723,6 +723,22 @@ def frontier_table(result: dict[str, Any]) -> str:
         )
     else:
         tail = ""
+    slopes = []
+    for r in rows:
+        roles = (r.get("k_by_gain") or {}).get("roles", {})
+        parts = [
+            f"{role} {v['slope_k_per_db']:+.2f} k/dB ({v['slope_ci95'][0]:+.2f} to "
+            f"{v['slope_ci95'][1]:+.2f})"
+            for role, v in roles.items()
+            if v.get("slope_k_per_db") is not None and v["slope_ci95"][0] is not None
+        ]
+        if parts:
+            slopes.append(f"{r['name']}: " + ", ".join(parts))
+    if slopes:
+        tail += (
+            "\nk sent against the gain seen one slot before (slot-weighted slope, 95% CI over "
+            "episodes; positive: k falls as the gain falls): " + "; ".join(slopes) + ".\n"
+        )
     return head + "\n".join(lines) + "\n" + tail
 
 
@@ -730,10 +746,12 @@ def table_note(result: dict[str, Any], source: str) -> str:
     """The line above a rendered table: where it comes from and under which settings."""
     st = result.get("settings", {})
     seeds = st.get("seeds", {})
+    arts = st.get("artifacts", {})
+    pis = ", ".join(f"{pi} {arts[pi]['sha256'][:8]}" for pi in ("pi1", "pi2", "pi3") if pi in arts)
     return (
         f"Generated from {source} by `ugvedge frontier`. {_title(result)}, "
         f"{seeds.get('split', '?')} seeds {seeds.get('first', '?')}..{seeds.get('last', '?')} "
-        "(every strategy on the same seeds), controller = the shipped pi1/pi2; r3/step = mean "
+        f"(every strategy on the same seeds), policies (sha256) {pis or '?'}; r3/step = mean "
         "per-slot r3 of an episode without terminal bonus, averaged over episodes.\n\n"
     )
 
