@@ -243,10 +243,23 @@ def test_killing_one_of_two_routed_edges_moves_its_pairs_and_counts_every_episod
         _end(*edges.values())
     t, kill = out["t"], out["kill"]
 
-    # the moved pair's UGVs failed safe: zero velocity for the slot in flight, both roles
-    for role in ROLES:
-        assert any(c[:3] == (kill["episode"], kill["slot"], role) and c[3] == c[4] == 0.0
-                   for c in out["commands"]), (role, kill)  # fmt: skip
+    # the moved pair's UGVs failed safe (their fail-safe counters, below) and, when the world
+    # went on with the kill's episode past the kill's slot, commanded zero velocity in it. An
+    # answer the edge sent just before SIGKILL still lands, so the zero command may be for a
+    # later slot than the one in flight; and with the stand-in policies an episode can end in
+    # that very slot (the box drops within a few slots), leaving no later slot to command
+    (inflight_ep,) = [
+        e for e in out["episodes"] if e["pair_id"] == sim_a and e["seed"] == kill["seed"]
+    ]
+    if inflight_ep["slots"] > kill["slot"] + 1:
+        for role in ROLES:
+            zeros = [
+                c
+                for c in out["commands"]
+                if c[:1] == (kill["episode"],) and c[1] >= kill["slot"] and c[2] == role
+                and c[3] == c[4] == 0.0
+            ]  # fmt: skip
+            assert zeros, (role, kill, [c for c in out["commands"] if c[2] == role][:6])
     assert min(out["failsafe"][sim_a]) >= 1
     assert out["failsafe"][sim_b] == (0, 0)  # the live edge's pair never noticed
     # within the bound: out of the healthy set, the next Join on the live edge
