@@ -14,9 +14,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 @dataclass
@@ -106,16 +107,30 @@ class Supervisor:
         ready = self.log_dir / f"{name}.ready.json"
         ready.unlink(missing_ok=True)
         child = self.start(name, argv_for(ready))
+        self.wait_ready(child, ready.exists, timeout_s, error)
+        return child, dict(json.loads(ready.read_text()))
+
+    def wait_ready(
+        self,
+        child: Child,
+        probe: Callable[[], T | None | bool],
+        timeout_s: float,
+        error: type[Exception] = RuntimeError,
+        what: str = "get ready",
+    ) -> T:
+        """Poll ``probe`` until it returns something truthy and return that. If the child
+        exits or ``timeout_s`` passes first, the child is stopped and ``error`` raised with
+        its last log lines."""
         deadline = time.monotonic() + timeout_s
-        while not ready.exists():
+        while not (got := probe()):
             if child.exited or time.monotonic() > deadline:
                 self.stop(child, grace_s=5.0)
                 raise error(
-                    f"{name} did not get ready (exit {child.proc.returncode}); last log lines "
-                    f"({child.log_path}):\n{child.log_tail()}"
+                    f"{child.name} did not {what} (exit {child.proc.returncode}); last log "
+                    f"lines ({child.log_path}):\n{child.log_tail()}"
                 )
             time.sleep(0.05)
-        return child, dict(json.loads(ready.read_text()))
+        return got  # type: ignore[return-value]
 
     def kill(self, child: Child) -> int | None:
         """SIGKILL the child's process group (a crash, for fault tests)."""

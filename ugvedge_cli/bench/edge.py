@@ -341,19 +341,15 @@ def _start_router(
         argv += ["--edge-target", s.grpc]
     with pinned(cpus):
         child = launcher.start(name, argv)
-    deadline = time.monotonic() + 60.0
-    while True:
-        m = _SERVING.search(child.log_path.read_text(errors="replace"))
-        if m:
-            metrics = f"http://127.0.0.1:{m.group(2)}" if m.group(2) else None
-            return Server(name, child.proc.pid, f"127.0.0.1:{m.group(1)}", metrics, cpus)
-        if child.exited or time.monotonic() > deadline:
-            launcher.stop(child, grace_s=5.0)
-            raise StackError(
-                f"{name} did not start serving (exit {child.proc.returncode}); last log lines "
-                f"({child.log_path}):\n{child.log_tail()}"
-            )
-        time.sleep(0.05)
+    m = launcher.wait_ready(
+        child,
+        lambda: _SERVING.search(child.log_path.read_text(errors="replace")),
+        60.0,
+        StackError,
+        what="start serving",
+    )
+    metrics = f"http://127.0.0.1:{m.group(2)}" if m.group(2) else None
+    return Server(name, child.proc.pid, f"127.0.0.1:{m.group(1)}", metrics, cpus)
 
 
 class _Window:
