@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from training.figures import save_figure
 from ugvedge.channel import ShannonChannel, episode_channel
 from ugvedge.config import ROLES, ChannelSettings, Settings, SimSettings
 
@@ -233,9 +234,4 @@ def plot_channel_modes(settings: Settings, path: str | Path, *, seed: int | None
         ax.set_ylabel("g (dB)")
         ax.set_title(titles[mode], fontsize=9)
     axes[-1].set_xlabel(f"time (s), front UGV, expert episode of layout seed {seed}")
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, path, dpi=120)

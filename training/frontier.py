@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from training.figures import save_figure
 from ugvedge.config import ROLES, Settings
 from ugvedge.stats import bootstrap_mean_ci, mcnemar_exact_p, paired_bootstrap_p
 from ugvedge.workers import map_in_workers, worker_state
@@ -670,12 +671,7 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
             f"r3 bootstrap p = {p['p_value_r3']:.3g} ({p['seeds']} paired seeds)"
         )
     fig.suptitle(f"success vs latency, same seeds ({_title(result)}){note}", fontsize=9)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, path, dpi=110)
 
 
 def _fmt_p(p: float | None) -> str:

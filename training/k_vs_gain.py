@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from training.figures import save_figure
 from ugvedge.config import ROLES
 
 GAIN_BIN_DB = 3.0
@@ -152,9 +153,4 @@ def plot_k_vs_gain(
     axes[0].set_ylabel("k sent at slot t + 1 (mean, 95% CI over episodes)")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, path, dpi=120)

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from training.figures import save_figure
+
 README_START = "<!-- results:start -->"
 README_END = "<!-- results:end -->"
 
@@ -140,11 +142,7 @@ def make_figures(
     ]
 
     def save(fig: Any, name: str) -> None:
-        path = out_dir / name
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written[name] = str(path)
+        written[name] = str(save_figure(fig, out_dir / name, dpi=110))
 
     ppo1 = [rows for rows in p1 if rows and "stage" in rows[0]]
     if ppo1:

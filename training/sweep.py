@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from training.evaluate import EvalSpec, evaluate
+from training.figures import save_figure
 from training.phase2 import Phase2Config, train_phase2
 from ugvedge.config import Settings
 from ugvedge.stats import bootstrap_mean_ci
@@ -156,8 +157,4 @@ def table_plot(rows: list[dict[str, Any]], path: Path) -> Path:
     ax2.grid(alpha=0.3)
     n = rows[0]["episodes"] if rows else 0
     fig.suptitle(f"Table I: one pi3 per (w6, w7), {n} paired evaluation episodes each", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
