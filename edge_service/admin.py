@@ -195,16 +195,18 @@ def strategy_pattern(k_min: int, k_max: int) -> str:
     """The regex of the k strategy specs the admin API takes: the canonical spelling (lower
     case, no spaces, decimals with at most a two-digit exponent) of what
     ``edge_service.strategies.parse_strategy`` accepts with this k range. ``fixed:K`` is held to
-    k_min..k_max and ``budget:MS`` to MS > 0 here, as the parser holds them, and no number can
-    overflow, so every string the schema allows is a strategy the edge takes; the spec the edge
-    reports back (``PairView.strategy``) matches it too unless the edge prints its number with a
-    three-digit exponent (tests/edge_service/test_admin_contract.py checks both)."""
+    k_min..k_max, ``budget:MS[:KMIN]`` to MS > 0 and KMIN in k_min..k_max here, as the parser
+    holds them, and no number can overflow, so every string the schema allows is a strategy the
+    edge takes; the spec the edge reports back (``PairView.strategy``) matches it too unless the
+    edge prints its number with a three-digit exponent (tests/edge_service/test_admin_contract.py
+    checks both)."""
     exp = r"([eE][-+]?[0-9]{1,2})?"
     number = rf"-?[0-9]+(\.[0-9]+)?{exp}"
     positive = rf"([0-9]*[1-9][0-9]*(\.[0-9]+)?|[0-9]+\.[0-9]*[1-9][0-9]*){exp}"  # a nonzero digit
+    k_range = int_range_pattern(k_min, k_max)
     return (
-        rf"^(drl|full|fixed:({int_range_pattern(k_min, k_max)})|random(:-?[0-9]+)?"
-        rf"|greedy(:{number})?|budget:{positive})$"
+        rf"^(drl|full|fixed:({k_range})|random(:-?[0-9]+)?"
+        rf"|greedy(:{number})?|budget:{positive}(:({k_range}))?)$"
     )
 
 
@@ -220,7 +222,7 @@ def strategy_body(k_min: int, k_max: int) -> type[StrategyIn]:
                 max_length=STRATEGY_MAX_LEN,
                 pattern=strategy_pattern(k_min, k_max),
                 description=f"drl, full, fixed:K ({k_min} <= K <= {k_max}), random[:SEED], "
-                "greedy[:DB], budget:MS (MS > 0)",
+                "greedy[:DB], budget:MS[:KMIN] (MS > 0, KMIN in the k range)",
             ),
         ),
     )

@@ -18,7 +18,9 @@ Spec strings (what the admin API, settings and the CLI accept):
   a slot number of the longest varint an episode of up to 16383 slots uses, so the budget holds
   in every slot. The k is used in the next slot, so the rule bets that the gain stays where it
   was (it can under a channel with memory, not under ``levels``). A frame without a stamp (no
-  proxy) counts as the best level of ``channel.levels_db``.
+  proxy) counts as the best level of ``channel.levels_db``;
+- ``budget:MS:KMIN`` the same rule with a floor: never below KMIN (k_min <= KMIN <= k_max), so
+  a bad channel costs latency instead of leaving pi1/pi2 a feature too short to hold the box.
 
 Strategies are pure and cheap (the training envs' evaluation imports them too); ``drl`` only
 says it needs pi3, the batcher runs pi3 for the pairs that use it.
@@ -256,16 +258,27 @@ def parse_strategy(
         thr = _float_arg(arg, spec) if arg else greedy_threshold_db
         return GreedyStrategy(thr, k_min, k_max, spec=f"greedy:{thr:g}" if arg else "greedy")
     if name == "budget":
-        ms = _budget_arg(arg, spec)
+        ms_arg, has_floor, floor_arg = arg.partition(":")
+        ms = _budget_arg(ms_arg, spec)
+        floor = k_min
+        if has_floor:
+            floor = _int_arg(floor_arg, spec, "budget:MS:KMIN needs an integer KMIN")
+            if not k_min <= floor <= k_max:
+                raise StrategyError(f"budget:MS:KMIN needs {k_min} <= KMIN <= {k_max}, got {floor}")
         if dtype not in ("float32", "float16"):
             raise StrategyError(f"budget:MS needs dtype float32 or float16, got {dtype!r}")
         bits = bits_for_k if bits_for_k is not None else frame_bits_function(dtype)
         return BudgetStrategy(
-            ms, k_min, k_max, channel if channel is not None else ChannelSettings(), bits
+            ms,
+            floor,
+            k_max,
+            channel if channel is not None else ChannelSettings(),
+            bits,
+            spec=f"budget:{ms:g}:{floor}" if has_floor else "",
         )
     raise StrategyError(
-        f"unknown strategy {spec!r}; use drl, fixed:K, random[:SEED], greedy[:DB], budget:MS "
-        "or full"
+        f"unknown strategy {spec!r}; use drl, fixed:K, random[:SEED], greedy[:DB], "
+        "budget:MS[:KMIN] or full"
     )
 
 

@@ -555,6 +555,8 @@ _MARKERS: dict[str, tuple[str, str]] = {
 
 
 def _marker(name: str) -> tuple[str, str]:
+    if re.fullmatch(r"budget:[^:]+:\d+", name):  # budget:MS:KMIN, the floored rule
+        return ("d", "C9")
     return _MARKERS.get(name.split(":", 1)[0], ("P", "C7"))
 
 
@@ -628,8 +630,8 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
                     fontsize=6,
                     color="C0",
                 )
-        budgets = sorted(
-            (r for r in adaptive if r["name"].startswith("budget:")),
+        budgets = sorted(  # the unfloored budget:MS rules, by MS
+            (r for r in adaptive if re.fullmatch(r"budget:[^:]+", r["name"])),
             key=lambda r: float(r["name"].split(":", 1)[1]),
         )
         if len(budgets) > 1:  # the budget family is an adaptive curve of its own

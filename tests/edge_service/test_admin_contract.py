@@ -119,7 +119,8 @@ def test_every_spec_the_schema_allows_is_taken_and_reported_back_in_it(
 @pytest.mark.parametrize(
     "spec",
     ["drl", "full", "fixed:1", "fixed:127", "random", "random:3", "random:-5", "greedy",
-     "greedy:-3.5", "greedy:1e+06", "budget:20", "budget:0.5", "budget:1e-05"],
+     "greedy:-3.5", "greedy:1e+06", "budget:20", "budget:0.5", "budget:1e-05", "budget:5:8",
+     "budget:0.5:127"],
 )  # fmt: skip
 def test_canonical_specs_are_in_the_schema(spec: str) -> None:
     assert re.fullmatch(strategy_pattern(1, 127), spec)
@@ -130,7 +131,8 @@ def test_canonical_specs_are_in_the_schema(spec: str) -> None:
     "spec",
     ["", "fixed", "fixed:", "fixed:0", "fixed:128", "fixed:2.5", "random:x", "greedy:nan",
      "greedy:inf", "greedy:1e400", "drl:1", "full:3", "budget", "budget:", "budget:0",
-     "budget:0.0", "budget:-1", "budget:0e5", "budget:1e-400", "bogus"],
+     "budget:0.0", "budget:-1", "budget:0e5", "budget:1e-400", "budget:5:0",
+     "budget:5:128", "budget:5:", "budget::8", "bogus"],
 )  # fmt: skip
 def test_specs_the_parser_refuses_are_outside_the_schema(spec: str) -> None:
     with pytest.raises(StrategyError):

@@ -125,6 +125,26 @@ def test_budget_k_min_floor_and_unstamped_gain() -> None:
     assert not s.needs_pi3 and initial_k(s, 20) == 20
 
 
+def test_budget_with_a_floor_is_the_budget_rule_clipped_at_kmin() -> None:
+    plain, floored = budget(5.0), parse("budget:5:8", bits_for_k=fake_bits)
+    assert floored.spec == "budget:5:8" and parse(" Budget:5.0:8 ").spec == "budget:5:8"
+    for gf in LEVELS:
+        for gr in LEVELS:
+            kf, kr = choose(plain, gains=(gf, gr))
+            assert choose(floored, gains=(gf, gr)) == (max(kf, 8), max(kr, 8))
+    assert choose(floored, gains=(-30.0, -30.0)) == (8, 8)  # nothing fits 5 ms at -30 dB
+    assert choose(floored, gains=(30.0, 30.0)) == choose(plain, gains=(30.0, 30.0))
+    for spec, words in (
+        ("budget:5:0", "1 <= KMIN <= 127"),
+        ("budget:5:128", "1 <= KMIN <= 127"),
+        ("budget:5:eight", "integer KMIN"),
+        ("budget:5:", "integer KMIN"),
+        ("budget::8", "needs a latency budget"),
+    ):
+        with pytest.raises(StrategyError, match=words):
+            parse(spec)
+
+
 def test_budget_spec_and_parse_errors() -> None:
     assert budget(20).spec == "budget:20" and parse(" BUDGET:2.50 ").spec == "budget:2.5"
     for spec, words in (

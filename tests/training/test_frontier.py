@@ -366,3 +366,18 @@ def test_tiny_real_frontier_run(tmp_path: Path) -> None:
     assert again.exit_code == 0, again.output
     assert (out_dir / "drl.jsonl").read_text().splitlines() == lines
     assert json.loads((tmp_path / "frontier.json").read_text())["strategies"] == out["strategies"]
+
+
+def test_plot_draws_the_budget_family_and_a_floored_budget_apart(tmp_path: Path) -> None:
+    """budget:MS rules form one curve ordered by MS; budget:MS:KMIN is a point of its own."""
+    from training.frontier import _marker, plot_frontier
+
+    store = synthetic()
+    for name, t_up in (("budget:5", 4.0), ("budget:20", 12.0), ("budget:5:8", 8.0)):
+        store[name] = {
+            s: {**r, "strategy": name, "mean_t_up_ms": t_up} for s, r in store["drl"].items()
+        }
+    names = ["fixed:8", "fixed:32", "drl", "budget:5", "budget:20", "budget:5:8"]
+    out = assemble_frontier(store, names, n_boot=200)
+    assert plot_frontier(out, tmp_path / "f.png").stat().st_size > 0
+    assert _marker("budget:5:8") != _marker("budget:5") == _marker("budget:20")
