@@ -23,6 +23,7 @@ import numpy as np
 from training.evaluate import EvalSpec, evaluate
 from training.figures import save_figure
 from training.phase2 import Phase2Config, train_phase2
+from ugvedge.artifacts import sha256_file
 from ugvedge.config import Settings
 from ugvedge.stats import bootstrap_mean_ci
 
@@ -52,6 +53,7 @@ def setting_row(
         "train_steps": int(summary["timesteps"]),
         "train_wall_s": round(float(summary["wall_s"]), 1),
         "pi3": str(summary["best"]),
+        "pi3_sha256": sha256_file(summary["best"]),
     }
 
 

@@ -53,6 +53,7 @@ def test_tiny_sweep_table_with_intervals_and_resume(tmp_path: Path) -> None:
         assert r["r3_ci95"][0] <= r["r3_per_step"] <= r["r3_ci95"][1]
         assert r["k_front_ci95"][0] <= r["k_front_ci95"][1]
         assert r["mean_max_t_up_ms"] > 0
+        assert len(r["pi3_sha256"]) == 64  # which pi3 each column measured
     # paired: every setting on the same evaluation seeds
     assert rows[0]["seeds"] == rows[1]["seeds"]
     # each setting trained with the phase-2 settings (gamma from --set), w6/w7 its own
