@@ -25,9 +25,17 @@ from training.figures import save_figure
 from training.phase2 import Phase2Config, train_phase2
 from ugvedge.artifacts import sha256_file
 from ugvedge.config import Settings
-from ugvedge.stats import bootstrap_mean_ci
+from ugvedge.stats import bootstrap_mean_ci, paired_bootstrap_slope
 
 WEIGHTS = ((0.99, 0.01), (0.9, 0.1), (0.8, 0.2), (0.7, 0.3), (0.6, 0.4), (0.5, 0.5))
+# per-episode figures whose trend against w7 the table reports: the paper's claim is that more
+# latency weight gives lower k and lower success
+TREND_METRICS: tuple[tuple[str, str], ...] = (
+    ("success", "success (share of episodes)"),
+    ("mean_k_front", "mean k^f"),
+    ("mean_k_rear", "mean k^r"),
+    ("mean_t_up_ms", "episode mean of max T_up (ms)"),
+)  # not r3: its weights are what the settings change, so its levels do not compare
 
 
 def setting_dir(runs_dir: Path, w6: float, w7: float) -> Path:
@@ -94,6 +102,51 @@ def run_sweep(
             ev_path.write_text(json.dumps(ev, indent=2))
         rows.append(setting_row(w6, w7, summary, ev["per_episode"]))
     return rows
+
+
+def trend_vs_w7(
+    runs_dir: Path,
+    weights: tuple[tuple[float, float], ...] = WEIGHTS,
+    *,
+    n_boot: int = 10_000,
+) -> dict[str, Any]:
+    """Slope of each ``TREND_METRICS`` figure against w7 across the finished settings, from
+    their eval.json, on the seeds every setting ran (paired bootstrap over seeds,
+    ``ugvedge.stats.paired_bootstrap_slope``); {} with fewer than two distinct w7."""
+    evals = []
+    for w6, w7 in weights:
+        ev = json.loads((setting_dir(runs_dir, w6, w7) / "eval.json").read_text())
+        evals.append((w7, {int(e["seed"]): e for e in ev["per_episode"]}))
+    if len({w7 for w7, _ in evals}) < 2:
+        return {}
+    seeds = sorted(set.intersection(*(set(by_seed) for _, by_seed in evals)))
+    x = [w7 for w7, _ in evals]
+    out: dict[str, Any] = {"seeds": len(seeds), "per": "unit of w7", "metrics": {}}
+    for key, label in TREND_METRICS:
+        if not all(key in by_seed[s] for _, by_seed in evals for s in seeds):
+            continue
+        y = [[float(by_seed[s][key]) for _, by_seed in evals] for s in seeds]
+        out["metrics"][key] = {"label": label, **paired_bootstrap_slope(x, y, n_boot=n_boot)}
+    return out
+
+
+def trend_markdown(trend: dict[str, Any]) -> str:
+    """The trend rows under the table: slope per unit w7, its interval and p."""
+    if not trend:
+        return ""
+    lines = [
+        f"Trend against w7 (least-squares slope per unit w7 over the settings, 95% paired "
+        f"bootstrap CI over the {trend['seeds']} seeds every setting ran):",
+        "",
+        "| figure | slope | 95% CI | p |",
+        "|---|---|---|---|",
+    ]
+    for m in trend["metrics"].values():
+        lo, hi = m["ci95"]
+        lines.append(
+            f"| {m['label']} | {m['slope']:+.4g} | {lo:+.4g} to {hi:+.4g} | {m['p_value']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def _pct(r: dict[str, Any]) -> str:

@@ -124,6 +124,53 @@ def bootstrap_mean_ci(
     return (float(lo), float(hi))
 
 
+def paired_bootstrap_slope(
+    x: Sequence[float] | np.ndarray,
+    y: Sequence[Sequence[float]] | np.ndarray,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, float]:
+    """Least-squares slope of the per-setting means of ``y`` against ``x``, with a paired
+    bootstrap interval and two-sided p value.
+
+    ``y[i, j]`` is seed i's value under setting j (every setting run on the same seeds), so a
+    resample draws whole seeds (rows) and keeps the pairing; the slope of each resample's column
+    means gives the percentile interval, and p = 2 * min(share <= 0, share >= 0) (the +1
+    correction as in ``paired_bootstrap_p``), so a trend is shown when the interval excludes 0."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    xs = np.asarray(x, dtype=np.float64).reshape(-1)
+    ys = np.asarray(y, dtype=np.float64)
+    if ys.ndim != 2 or ys.shape[1] != xs.size or ys.shape[0] < 1:
+        raise ValueError(f"y must be (seeds, {xs.size}), got shape {ys.shape}")
+    if xs.size < 2 or np.ptp(xs) == 0.0:
+        raise ValueError("need at least two distinct x")
+    if not (np.isfinite(xs).all() and np.isfinite(ys).all()):
+        raise ValueError("values must be finite")
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    xc = (xs - xs.mean()) / float(((xs - xs.mean()) ** 2).sum())  # slope = xc @ column means
+    slope = float(xc @ ys.mean(axis=0))
+    rng = np.random.default_rng(seed)
+    n = ys.shape[0]
+    boot = np.empty(n_boot, dtype=np.float64)
+    rows = max(1, _BOOT_CHUNK_VALUES // (n * xs.size))
+    for start in range(0, n_boot, rows):
+        m = min(rows, n_boot - start)
+        means = ys[rng.integers(0, n, size=(m, n))].mean(axis=1)  # (m, settings)
+        boot[start : start + m] = means @ xc
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(boot, [alpha, 1.0 - alpha])
+    below = (int(np.count_nonzero(boot <= 0.0)) + 1) / (n_boot + 1)
+    above = (int(np.count_nonzero(boot >= 0.0)) + 1) / (n_boot + 1)
+    return {
+        "slope": slope,
+        "ci95": [float(lo), float(hi)],
+        "p_value": min(1.0, 2 * min(below, above)),
+    }
+
+
 # -- percentiles ---------------------------------------------------------------------------------
 def quantile(samples: Sequence[float] | np.ndarray, q: float) -> float | None:
     """Nearest-rank ``q``-quantile (q in [0, 1]) of raw samples; None when there are none.

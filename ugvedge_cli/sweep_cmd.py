@@ -58,7 +58,14 @@ def sweep_command(
     Every setting is a phase-2 run with the settings of the main one (settings.phase2, e.g.
     `--set phase2.gamma=0.97`), only w6 and w7 changed."""
     from training.phase2 import Phase2Config
-    from training.sweep import WEIGHTS, run_sweep, table_markdown, table_plot
+    from training.sweep import (
+        WEIGHTS,
+        run_sweep,
+        table_markdown,
+        table_plot,
+        trend_markdown,
+        trend_vs_w7,
+    )
     from ugvedge.artifacts import ArtifactError, ArtifactStore
 
     s = settings_from(ctx)
@@ -100,11 +107,15 @@ def sweep_command(
         f"lambda {base.gae_lambda:g}, channel {s.channel.mode}, LiDAR {base.lidar_preset}; "
         f"evaluated on the first {episodes} evaluation seeds (the same for every setting).\n\n"
     )
-    (docs / "table1.md").write_text("# Table I (weight sweep)\n\n" + note + md)
-    (docs / "table1.json").write_text(json.dumps(rows, indent=2))
+    trend = trend_vs_w7(runs_dir, pairs)
+    trend_md = trend_markdown(trend)
+    table = "# Table I (weight sweep)\n\n" + note + md + ("\n" + trend_md if trend_md else "")
+    (docs / "table1.md").write_text(table)
+    result = {"rows": rows, "trend_vs_w7": trend}
+    (docs / "table1.json").write_text(json.dumps(result, indent=2))
     table_plot(rows, docs / "table1.png")
-    typer.echo(md)
-    write_json(rows, json_path)
+    typer.echo(md + trend_md)
+    write_json(result, json_path)
 
 
 def plots_command(

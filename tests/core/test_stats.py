@@ -129,3 +129,25 @@ def test_bootstrap_mean_ci() -> None:
     assert bootstrap_mean_ci([-0.3]) == (-0.3, -0.3)
     with pytest.raises(ValueError):
         bootstrap_mean_ci(v, level=1.0)
+
+
+def test_paired_bootstrap_slope_trend_null_and_pairing() -> None:
+    from ugvedge.stats import paired_bootstrap_slope
+
+    rng = np.random.default_rng(0)
+    x = np.array([0.01, 0.1, 0.2, 0.3, 0.4, 0.5])
+    seed_effect = rng.normal(0.0, 5.0, size=(40, 1))  # large, shared by every setting of a seed
+    falling = 20.0 - 10.0 * x + seed_effect + rng.normal(0.0, 0.5, size=(40, 6))
+    t = paired_bootstrap_slope(x, falling, n_boot=2000, seed=1)
+    assert t["ci95"][0] <= t["slope"] <= t["ci95"][1] < 0 and t["p_value"] < 0.01
+    assert abs(t["slope"] - np.polyfit(x, falling.mean(axis=0), 1)[0]) < 1e-9
+    # pairing: the seed effect cancels, so the interval is far narrower than the seed spread
+    assert t["ci95"][1] - t["ci95"][0] < 2.0
+    flat = 20.0 + seed_effect + rng.normal(0.0, 0.5, size=(40, 6))
+    f = paired_bootstrap_slope(x, flat, n_boot=2000, seed=1)
+    assert f["ci95"][0] < 0 < f["ci95"][1] and f["p_value"] > 0.05
+    assert paired_bootstrap_slope(x, flat, n_boot=2000, seed=1) == f  # reproducible by seed
+    with pytest.raises(ValueError, match="shape"):
+        paired_bootstrap_slope(x, flat[:, :5])
+    with pytest.raises(ValueError, match="distinct"):
+        paired_bootstrap_slope([0.2, 0.2], flat[:, :2])

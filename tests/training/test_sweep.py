@@ -45,7 +45,14 @@ def _args(tmp: Path, *extra: str) -> list[str]:
 def test_tiny_sweep_table_with_intervals_and_resume(tmp_path: Path) -> None:
     res = CliRunner().invoke(app, _args(tmp_path, "--json", str(tmp_path / "rows.json")))
     assert res.exit_code == 0, res.output
-    rows = json.loads((tmp_path / "rows.json").read_text())
+    result = json.loads((tmp_path / "rows.json").read_text())
+    rows = result["rows"]
+    trend = result["trend_vs_w7"]
+    assert trend["seeds"] == 2 and {"success", "mean_k_front", "mean_t_up_ms"} <= set(
+        trend["metrics"]
+    )
+    for m in trend["metrics"].values():
+        assert m["ci95"][0] <= m["slope"] <= m["ci95"][1] and 0 < m["p_value"] <= 1
     assert [(r["w6"], r["w7"]) for r in rows] == [(0.9, 0.1), (0.5, 0.5)]
     for r in rows:
         assert r["episodes"] == 2 and r["train_steps"] == 16
@@ -60,7 +67,7 @@ def test_tiny_sweep_table_with_intervals_and_resume(tmp_path: Path) -> None:
     state = json.loads((tmp_path / "sweep" / "w6_0.5_w7_0.5" / "summary.json").read_text())
     assert state["timesteps"] == 16
     md = (tmp_path / "docs" / "table1.md").read_text()
-    assert "gamma 0.95" in md and "success % (95% CI)" in md
+    assert "gamma 0.95" in md and "success % (95% CI)" in md and "Trend against w7" in md
     assert (tmp_path / "docs" / "table1.png").stat().st_size > 0
     # resumed: both settings are finished, nothing trains or evaluates again
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "sweep").rglob("*.json")}
