@@ -766,27 +766,21 @@ def doc_key(result: dict[str, Any]) -> str:
 def update_doc(doc: str | Path, result: dict[str, Any], block: str) -> Path:
     """Put ``block`` between this run's markers in ``doc`` (``frontier:<mode>-<preset>``), so
     one page holds one section per channel mode and preset; creates the page if absent."""
-    path = Path(doc)
+    from training.doc_blocks import put_block
+
     key = doc_key(result)
-    start, end = DOC_MARK.format(key=key, end="start"), DOC_MARK.format(key=key, end="end")
-    text = (
-        path.read_text()
-        if path.exists()
-        else (
+    return put_block(
+        doc,
+        DOC_MARK.format(key=key, end="start"),
+        DOC_MARK.format(key=key, end="end"),
+        block,
+        heading=f"## {key}",
+        new_page=(
             "# The success-vs-latency frontier\n\n"
             "Every k strategy on the same seeds (`ugvedge frontier`); sections below are generated "
             "from the frontier JSONs by `ugvedge frontier --from-json ... --doc`.\n"
-        )
+        ),
     )
-    section = f"{start}\n{block}{end}"
-    if start in text and end in text:
-        a, b = text.index(start), text.index(end) + len(end)
-        text = text[:a] + section + text[b:]
-    else:
-        text = text.rstrip() + f"\n\n## {key}\n\n" + section + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    return path
 
 
 @dataclass(frozen=True)

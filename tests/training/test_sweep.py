@@ -43,7 +43,13 @@ def _args(tmp: Path, *extra: str) -> list[str]:
 
 
 def test_tiny_sweep_table_with_intervals_and_resume(tmp_path: Path) -> None:
-    res = CliRunner().invoke(app, _args(tmp_path, "--json", str(tmp_path / "rows.json")))
+    (tmp_path / "README.md").write_text("# x\n\nhand-written\n")
+    res = CliRunner().invoke(
+        app,
+        _args(
+            tmp_path, "--json", str(tmp_path / "rows.json"), "--readme", str(tmp_path / "README.md")
+        ),
+    )
     assert res.exit_code == 0, res.output
     result = json.loads((tmp_path / "rows.json").read_text())
     rows = result["rows"]
@@ -69,6 +75,9 @@ def test_tiny_sweep_table_with_intervals_and_resume(tmp_path: Path) -> None:
     md = (tmp_path / "docs" / "table1.md").read_text()
     assert "gamma 0.95" in md and "success % (95% CI)" in md and "Trend against w7" in md
     assert (tmp_path / "docs" / "table1.png").stat().st_size > 0
+    page = (tmp_path / "README.md").read_text()  # --readme: the table in its marked block
+    assert page.startswith("# x\n") and "<!-- table1:start -->" in page and "| w6 |" in page
+    assert "](docs/table1.png)" in page
     # resumed: both settings are finished, nothing trains or evaluates again
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "sweep").rglob("*.json")}
     again = CliRunner().invoke(app, _args(tmp_path, "--resume"))
