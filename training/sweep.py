@@ -171,7 +171,7 @@ def table_markdown(rows: list[dict[str, Any]]) -> str:
         "| mean max T_up (ms) | " + " | ".join(f"{r['mean_max_t_up_ms']:.2f}" for r in rows) + " |",
         "| r3 per step (95% CI) | "
         + " | ".join(
-            f"{r['r3_per_step']:.4f} ({r['r3_ci95'][0]:.4f}-{r['r3_ci95'][1]:.4f})" for r in rows
+            f"{r['r3_per_step']:.4f} ({r['r3_ci95'][0]:.4f} to {r['r3_ci95'][1]:.4f})" for r in rows
         )
         + " |",
         "| episodes | " + " | ".join(str(r["episodes"]) for r in rows) + " |",

@@ -113,7 +113,8 @@ def sweep_command(
     )
     note = (
         f"pi3 {start}, {base.total_steps} PPO steps per setting, gamma {base.gamma:g}, GAE "
-        f"lambda {base.gae_lambda:g}, channel {s.channel.mode}, LiDAR {base.lidar_preset}; "
+        f"lambda {base.gae_lambda:g}, channel {s.channel.mode}, LiDAR {base.lidar_preset} "
+        f"({s.sim.lidar_backend} rays); each setting's pi3 is its best validation checkpoint, "
         f"evaluated on the first {episodes} evaluation seeds (the same for every setting).\n\n"
     )
     trend = trend_vs_w7(runs_dir, pairs)
