@@ -634,6 +634,7 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
             (r for r in adaptive if re.fullmatch(r"budget:[^:]+", r["name"])),
             key=lambda r: float(r["name"].split(":", 1)[1]),
         )
+        floored = [r for r in adaptive if re.fullmatch(r"budget:[^:]+:\d+", r["name"])]
         if len(budgets) > 1:  # the budget family is an adaptive curve of its own
             ax.plot(
                 [r[key] for r in budgets],
@@ -646,6 +647,8 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
             m, c = _marker(r["name"])
             if r in budgets:  # one family, one marker: a shade per budget
                 c = plt.get_cmap("Greens")(0.45 + 0.5 * budgets.index(r) / max(1, len(budgets) - 1))
+            elif r in floored:  # the floored rules: a shade of their own each
+                c = plt.get_cmap("cool")(0.1 + 0.8 * floored.index(r) / max(1, len(floored) - 1))
             ax.errorbar(
                 [r[key]],
                 [r["success_rate"]],
