@@ -554,8 +554,13 @@ _MARKERS: dict[str, tuple[str, str]] = {
 }
 
 
+def _is_floored_budget(name: str) -> bool:
+    """budget:MS:KMIN, the latency-budget rule with a floor on k."""
+    return re.fullmatch(r"budget:[^:]+:\d+", name) is not None
+
+
 def _marker(name: str) -> tuple[str, str]:
-    if re.fullmatch(r"budget:[^:]+:\d+", name):  # budget:MS:KMIN, the floored rule
+    if _is_floored_budget(name):
         return ("d", "C9")
     return _MARKERS.get(name.split(":", 1)[0], ("P", "C7"))
 
@@ -634,7 +639,7 @@ def plot_frontier(result: dict[str, Any], path: str | Path) -> Path:
             (r for r in adaptive if re.fullmatch(r"budget:[^:]+", r["name"])),
             key=lambda r: float(r["name"].split(":", 1)[1]),
         )
-        floored = [r for r in adaptive if re.fullmatch(r"budget:[^:]+:\d+", r["name"])]
+        floored = [r for r in adaptive if _is_floored_budget(r["name"])]
         if len(budgets) > 1:  # the budget family is an adaptive curve of its own
             ax.plot(
                 [r[key] for r in budgets],

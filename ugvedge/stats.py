@@ -150,16 +150,12 @@ def paired_bootstrap_slope(
         raise ValueError("values must be finite")
     if n_boot < 1:
         raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    xc = (xs - xs.mean()) / float(((xs - xs.mean()) ** 2).sum())  # slope = xc @ column means
-    slope = float(xc @ ys.mean(axis=0))
-    rng = np.random.default_rng(seed)
-    n = ys.shape[0]
-    boot = np.empty(n_boot, dtype=np.float64)
-    rows = max(1, _BOOT_CHUNK_VALUES // (n * xs.size))
-    for start in range(0, n_boot, rows):
-        m = min(rows, n_boot - start)
-        means = ys[rng.integers(0, n, size=(m, n))].mean(axis=1)  # (m, settings)
-        boot[start : start + m] = means @ xc
+    xc = (xs - xs.mean()) / float(((xs - xs.mean()) ** 2).sum())
+    # the slope is linear in the column means: slope = xc @ mean(rows) = mean(rows @ xc), so a
+    # resample of whole seeds is a bootstrap mean of each seed's own projection onto xc
+    per_seed = ys @ xc
+    slope = float(per_seed.mean())
+    boot = _bootstrap_means(per_seed, n_boot, seed)
     alpha = (1.0 - level) / 2.0
     lo, hi = np.quantile(boot, [alpha, 1.0 - alpha])
     below = (int(np.count_nonzero(boot <= 0.0)) + 1) / (n_boot + 1)
