@@ -80,6 +80,7 @@ from typing import Any
 import numpy as np
 
 from ugvedge.config import ROLES, Phase1PpoSettings, Settings
+from ugvedge.spaces import spaces_only_env
 
 log = logging.getLogger(__name__)
 
@@ -237,29 +238,6 @@ def run_episode(
 
 
 # --------------------------------------------------------------------------- the PPO agents
-def _spaces_env(pi: str) -> Any:
-    """A stand-in env that only carries pi's served spaces: SB3 builds a model's policy and
-    buffer from an env's spaces, the stepping is done by ``run_episode``."""
-    import gymnasium as gym
-
-    from ugvedge.spaces import POLICY_SPACES
-
-    obs_fn, act_fn = POLICY_SPACES[pi]
-
-    class _Spaces(gym.Env):
-        observation_space = obs_fn()
-        action_space = act_fn()
-
-        def reset(self, *, seed: int | None = None, options: dict | None = None) -> Any:
-            super().reset(seed=seed)
-            return self.observation_space.sample(), {}
-
-        def step(self, action: Any) -> Any:  # pragma: no cover - never stepped
-            raise RuntimeError("phase-1 PPO models are stepped by training.phase1_ppo")
-
-    return _Spaces()
-
-
 def make_agent(
     pi: str, cfg: Phase1PpoSettings, seed: int, net_arch: tuple[int, ...], log_std_init: float
 ) -> Any:
@@ -268,7 +246,7 @@ def make_agent(
 
     return PPO(
         "MlpPolicy",
-        _spaces_env(pi),
+        spaces_only_env(pi),
         learning_rate=cfg.learning_rate,
         n_steps=max(cfg.batch_size, 2),  # unused: run_episode fills a buffer per update
         batch_size=cfg.batch_size,

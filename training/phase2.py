@@ -162,6 +162,50 @@ def validate_pi3(
     }
 
 
+def keep_episode_rows(csv_path: Path, episodes: int) -> None:
+    """Keep the first ``episodes`` rows of a run's CSV: the episodes a killed run logged after
+    its last checkpoint belong to training the resumed run does not continue, so they go."""
+    with csv_path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    if len(rows) <= episodes:
+        return
+    tmp = csv_path.with_suffix(".tmp.csv")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, EPISODE_FIELDS)
+        w.writeheader()
+        w.writerows(rows[:episodes])
+    tmp.replace(csv_path)
+
+
+def build_pi3_model(cfg: Phase2Config, env: Any, tensorboard_log: str | None = None) -> Any:
+    """A fresh SB3 PPO pi3 with this run's head and hyperparameters on ``env`` (a VecEnv, or
+    any env carrying KSelect's spaces): the one constructor of the phase-2 runs and of a
+    warm start built elsewhere (training/pi3_clone.py), so ``--init-from`` finds the same
+    policy class and shapes."""
+    from stable_baselines3 import PPO
+
+    if cfg.head not in ("smooth", "mlp"):
+        raise ValueError(f"head must be 'smooth' or 'mlp', got {cfg.head!r}")
+    from ugvedge.k_policy import SmoothKPolicy
+
+    return PPO(
+        SmoothKPolicy if cfg.head == "smooth" else "MlpPolicy",
+        env,
+        seed=cfg.seed,
+        device="cpu",
+        learning_rate=cfg.lr,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        ent_coef=cfg.ent_coef,
+        policy_kwargs={"net_arch": list(cfg.net_arch)},
+        tensorboard_log=tensorboard_log,
+        verbose=0,
+    )
+
+
 def train_phase2(
     settings: Settings,
     run_dir: Path,
@@ -203,6 +247,8 @@ def train_phase2(
     if not csv_path.exists():
         with csv_path.open("w", newline="") as f:
             csv.DictWriter(f, EPISODE_FIELDS).writeheader()
+    else:
+        keep_episode_rows(csv_path, int(state["episodes"]))
     sj = settings.model_dump_json()
     fns = [_env_fn(sj, cfg, i) for i in range(cfg.n_envs)]
     venv = SubprocVecEnv(fns) if cfg.n_envs > 1 else DummyVecEnv(fns)
@@ -211,26 +257,7 @@ def train_phase2(
         model = PPO.load(str(ckpt), env=venv, device="cpu")
         log.info("resumed pi3 from %s at %d steps", ckpt, model.num_timesteps)
     else:
-        if cfg.head not in ("smooth", "mlp"):
-            raise ValueError(f"head must be 'smooth' or 'mlp', got {cfg.head!r}")
-        from ugvedge.k_policy import SmoothKPolicy
-
-        model = PPO(
-            SmoothKPolicy if cfg.head == "smooth" else "MlpPolicy",
-            venv,
-            seed=cfg.seed,
-            device="cpu",
-            learning_rate=cfg.lr,
-            n_steps=cfg.n_steps,
-            batch_size=cfg.batch_size,
-            n_epochs=cfg.n_epochs,
-            gamma=cfg.gamma,
-            gae_lambda=cfg.gae_lambda,
-            ent_coef=cfg.ent_coef,
-            policy_kwargs={"net_arch": list(cfg.net_arch)},
-            tensorboard_log=str(run_dir / "tb"),
-            verbose=0,
-        )
+        model = build_pi3_model(cfg, venv, tensorboard_log=str(run_dir / "tb"))
         if cfg.init_from:
             # weights only: optimizer, step count and schedules start fresh for this run
             src = PPO.load(cfg.init_from, device="cpu")

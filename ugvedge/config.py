@@ -513,6 +513,24 @@ class Phase2Settings(BaseModel):
     coherence_slots: int = Field(1, gt=0, description="hold g for N slots (1 = DESIGN.md)")
 
 
+class Pi3CloneSettings(BaseModel):
+    """pi3's warm start by behaviour cloning (`ugvedge train pi3-clone`, training/pi3_clone.py):
+    a rule-based k strategy drives KSelect-v0 episodes, pi3's actor learns its k and its critic
+    the shaped returns; `train phase2 --init-from` then trains it by PPO on r3. The phase-2
+    fields (head, net_arch, gamma, w6, w7, LiDAR preset) come from settings.phase2."""
+
+    rule: str = Field("budget:1:8", description="the k strategy cloned (edge strategy spec)")
+    episodes: int = Field(40, gt=0, description="training-seed episodes driven by the rule")
+    seed: int = Field(1, description="episode layouts (train split) and initial weights")
+    holdout: float = Field(
+        0.2, ge=0, lt=1, description="share of the episodes kept out of the fit, for its figures"
+    )
+    bc_epochs: int = Field(100, gt=0, description="passes of the actor's cross-entropy fit")
+    critic_epochs: int = Field(60, gt=0, description="passes of the critic's fit (actor fixed)")
+    batch_size: int = Field(256, gt=0, description="slots per gradient step")
+    lr: float = Field(1e-3, gt=0, description="Adam step of both fits")
+
+
 class Phase1PpoSettings(BaseModel):
     """Phase 1 by PPO (`ugvedge train phase1-ppo`, training/phase1_ppo.py): pi1 and pi2 learn
     together in the same episodes (the paper's Algorithm 1), warm-started from the DAgger
@@ -638,6 +656,7 @@ class Settings(BaseSettings):
     phase1: Phase1Settings = Field(default_factory=Phase1Settings)
     phase2: Phase2Settings = Field(default_factory=Phase2Settings)
     phase1_ppo: Phase1PpoSettings = Field(default_factory=Phase1PpoSettings)
+    pi3_clone: Pi3CloneSettings = Field(default_factory=Pi3CloneSettings)
     paths: PathSettings = Field(default_factory=PathSettings)
     log_level: str = "INFO"
 

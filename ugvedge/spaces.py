@@ -8,6 +8,7 @@ pi1/pi2 see [x~_front (128), x~_rear (128), goal vector (3)] = 259 values; pi3 s
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -15,7 +16,7 @@ from ugvedge.observation import CONTROL_OBS_DIM, K_OBS_DIM, observation_bounds
 
 K_CHOICES = 127  # pi3 picks k in 1..127 as action index 0..126
 
-__all__ = ["CONTROL_OBS_DIM", "K_OBS_DIM", "K_CHOICES", "POLICY_SPACES"]
+__all__ = ["CONTROL_OBS_DIM", "K_OBS_DIM", "K_CHOICES", "POLICY_SPACES", "spaces_only_env"]
 
 
 def control_observation_space() -> spaces.Box:
@@ -55,3 +56,23 @@ POLICY_SPACES = {
     "pi2": (control_observation_space, rear_action_space),
     "pi3": (k_observation_space, k_action_space),
 }
+
+
+def spaces_only_env(pi: str) -> gym.Env:
+    """An env that only carries ``pi``'s served spaces: SB3 builds a model's policy and buffer
+    from an env's spaces, where the caller steps the episodes itself (phase-1 PPO, pi3's
+    behaviour-cloned warm start). Stepping it is an error."""
+    obs_fn, act_fn = POLICY_SPACES[pi]
+
+    class _Spaces(gym.Env):
+        observation_space = obs_fn()
+        action_space = act_fn()
+
+        def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple:
+            super().reset(seed=seed)
+            return self.observation_space.sample(), {}
+
+        def step(self, action: object) -> tuple:  # pragma: no cover - never stepped
+            raise RuntimeError(f"a spaces-only {pi} env is never stepped")
+
+    return _Spaces()

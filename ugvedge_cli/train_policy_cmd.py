@@ -14,6 +14,7 @@ command, seed, steps, wall time and validation figures.
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
@@ -21,7 +22,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ugvedge.config import Phase1Settings, Phase2Settings
+from ugvedge.config import Phase1Settings, Phase2Settings, Pi3CloneSettings
 from ugvedge_cli.common import fail, settings_from, write_json
 from ugvedge_cli.settings_flags import settings_flags
 from ugvedge_cli.train_cmd import _command_line, app
@@ -184,9 +185,7 @@ def run_phase2(
             "w6": p.w6,
             "w7": p.w7,
             "coherence_slots": p.coherence_slots,
-            "init_from": (
-                {"path": init_from, "sha256": _sha256(init_from)} if init_from else "scratch"
-            ),
+            "init_from": _init_from_meta(init_from) if init_from else "scratch",
             "channel_mode": settings.channel.mode,
             "ray_caster": settings.sim.lidar_backend,
             # the frozen pi1/pi2 of its episodes: a pi3 answers for the controllers it saw
@@ -200,6 +199,71 @@ def run_phase2(
         }
         summary["registered"] = {"pi3": _register(settings, "pi3", Path(summary["best"]), meta)}
     return summary
+
+
+def _init_from_meta(init_from: str) -> dict[str, Any]:
+    """Path and sha256 of a warm start; for a behaviour-cloned one (``train pi3-clone``'s
+    clone.zip beside its summary.json) also how it was made: rule, episodes, fit figures."""
+    from training.pi3_clone import METHOD
+
+    meta: dict[str, Any] = {"path": init_from, "sha256": _sha256(init_from)}
+    summary = Path(init_from).with_name("summary.json")
+    if Path(init_from).name == "clone.zip" and summary.is_file():
+        s = json.loads(summary.read_text())
+        if s.get("method") == METHOD:
+            meta["warm_start"] = {
+                k: s.get(k)
+                for k in ("method", "plan", "settings", "episodes", "holdout_episodes")
+                + ("rule_success_rate", "holdout", "command")
+            }
+    return meta
+
+
+@app.command("pi3-clone")
+@settings_flags("pi3_clone", Pi3CloneSettings)
+def train_pi3_clone_cmd(
+    ctx: typer.Context,
+    settings_overrides: dict[str, Any],
+    pi1: Annotated[str | None, typer.Option("--pi1", help="pi1 zip (default: registered)")] = None,
+    pi2: Annotated[str | None, typer.Option("--pi2", help="pi2 zip (default: registered)")] = None,
+    run_dir: Annotated[Path, typer.Option("--run-dir")] = Path("runs/pi3_clone"),
+    untrained: Untrained = False,
+    json_path: Annotated[str | None, typer.Option("--json")] = None,
+) -> None:
+    """pi3's warm start: a rule-based k strategy (--rule, e.g. budget:1:8) drives KSelect-v0
+    episodes; pi3's actor learns its k, its critic the returns (phase 2's gamma, w6, w7,
+    head). Writes <run-dir>/clone.zip, for `train phase2 --init-from`; never registers.
+    Rerunning the same command resumes the episode collection."""
+    from edge_service.strategies import StrategyError
+    from training.phase2 import Phase2Config
+    from training.pi3_clone import clone_pi3
+    from ugvedge.artifacts import ArtifactError, ArtifactStore
+
+    settings = settings_from(ctx, **settings_overrides)
+    store = ArtifactStore(settings.paths.models_dir)
+    names = settings.edge.policy_artifacts
+    try:
+        p1 = pi1 or str(store.path(names["pi1"]))
+        p2 = pi2 or str(store.path(names["pi2"]))
+    except ArtifactError as exc:
+        fail(f"pi3-clone needs pi1/pi2: {exc} (run `ugvedge train phase1` or pass --pi1/--pi2)")
+    phase2 = Phase2Config.from_settings(
+        settings.phase2, pi1_path=p1, pi2_path=p2, untrained=untrained
+    )
+    try:
+        out = clone_pi3(settings, run_dir, settings.pi3_clone, phase2)
+    except (StrategyError, RuntimeError, ValueError) as exc:
+        fail(str(exc))
+    out["command"] = _command_line()
+    (run_dir / "summary.json").write_text(json.dumps(out, indent=2))
+    h = out["holdout"] or out["fit"]
+    typer.echo(
+        f"pi3 clone of {out['plan']['rule']}: {out['episodes']} episodes "
+        f"(rule success {out['rule_success_rate']:.0%}); served k within 2 of the rule's: "
+        f"front {h['front']['within_2']:.0%}, rear {h['rear']['within_2']:.0%}",
+        err=True,
+    )
+    write_json(out, json_path)
 
 
 @app.command("phase2")

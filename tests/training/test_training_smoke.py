@@ -232,3 +232,17 @@ def test_register_refuses_wrong_spaces_and_registers(tmp_path: Path, tiny_settin
     dst = _register(s, "pi2", src, {"seed": 3})
     assert Path(dst) == tmp_path / "m" / "pi2.zip"
     assert ArtifactStore(tmp_path / "m").meta("pi2")["seed"] == 3
+
+
+def test_resume_drops_the_rows_logged_after_the_last_checkpoint(tmp_path: Path) -> None:
+    from training.phase2 import EPISODE_FIELDS, keep_episode_rows
+
+    p = tmp_path / "episodes.csv"
+    with p.open("w", newline="") as f:
+        w = csv.DictWriter(f, EPISODE_FIELDS)
+        w.writeheader()
+        w.writerows({"phase": 2, "episode": i, "timestep": 10 * i} for i in range(1, 6))
+    keep_episode_rows(p, 3)  # the checkpoint counted 3 episodes
+    assert [r["episode"] for r in _rows(p)] == ["1", "2", "3"]
+    keep_episode_rows(p, 7)  # fewer rows than counted: nothing to drop
+    assert len(_rows(p)) == 3
