@@ -15,7 +15,8 @@ What is fitted:
   its mass around the rule's k, and its median (the served, deterministic k) follows it;
 - the critic, with the actor fixed, by least squares on the discounted returns (phase 2's gamma,
   the reward PPO sees: r3, the failure penalty and the potential-based shaping) of the same
-  slots; a timeout's return is cut at the last slot.
+  slots, keeping the epoch of lowest error on the held-out episodes; a timeout's return is
+  cut at the last slot.
 
 Episodes run on training seeds (one ``KSelectEnv``, pi1/pi2 frozen as in phase 2), each saved
 as it finishes (``episodes/ep_NNN.npz``), so a killed collection resumes where it stopped.
@@ -110,10 +111,14 @@ def fit_clone(
     returns: np.ndarray,
     cfg: Pi3CloneSettings,
     *,
+    holdout: tuple[np.ndarray, np.ndarray] | None = None,
     progress: bool = True,
 ) -> dict[str, list[float]]:
     """The actor by cross-entropy on the rule's actions, then the critic on the returns with
-    the actor fixed (module docstring); the per-epoch losses."""
+    the actor fixed (module docstring); the per-epoch losses. With ``holdout`` (observations,
+    returns of episodes kept out of the fit) the critic keeps the epoch of lowest held-out
+    error: s3 holds no goal distance, so most of a return's spread (how long the route is)
+    is beyond it, and further epochs only memorize the fitted episodes."""
     import torch
     from tqdm import tqdm
 
@@ -122,7 +127,7 @@ def fit_clone(
     act_t = torch.as_tensor(actions.astype(np.int64))
     ret_t = torch.as_tensor(returns)
     actor, critic = _param_groups(model)
-    losses: dict[str, list[float]] = {"bc": [], "critic": []}
+    losses: dict[str, list[float]] = {"bc": [], "critic": [], "critic_holdout": []}
     opt = torch.optim.Adam(actor, lr=cfg.lr)
     for _ in tqdm(range(cfg.bc_epochs), desc="pi3 clone: actor", disable=not progress):
         tot, n = 0.0, 0
@@ -134,6 +139,8 @@ def fit_clone(
             tot, n = tot + loss.item() * len(b), n + len(b)
         losses["bc"].append(tot / n)
     opt = torch.optim.Adam(critic, lr=cfg.lr)
+    hold = None if holdout is None else (torch.as_tensor(holdout[0]), torch.as_tensor(holdout[1]))
+    best: tuple[float, dict[str, Any]] | None = None
     for _ in tqdm(range(cfg.critic_epochs), desc="pi3 clone: critic", disable=not progress):
         tot, n = 0.0, 0
         for b in _batches(len(obs), cfg.batch_size, rng):
@@ -144,6 +151,16 @@ def fit_clone(
             opt.step()
             tot, n = tot + loss.item() * len(b), n + len(b)
         losses["critic"].append(tot / n)
+        if hold is not None:
+            with torch.no_grad():
+                h = torch.nn.functional.mse_loss(
+                    model.policy.predict_values(hold[0]).flatten(), hold[1]
+                ).item()
+            losses["critic_holdout"].append(h)
+            if best is None or h < best[0]:
+                best = (h, {k: v.clone() for k, v in model.policy.state_dict().items()})
+    if best is not None:
+        model.policy.load_state_dict(best[1])
     return losses
 
 
@@ -246,8 +263,16 @@ def clone_pi3(
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     model = build_pi3_model(phase2, DummyVecEnv([lambda: spaces_only_env("pi3")]))
-    fit = parts["fit"]
-    losses = fit_clone(model, fit["obs"], fit["actions"], fit["returns"], cfg, progress=progress)
+    fit, held = parts["fit"], parts.get("holdout")
+    losses = fit_clone(
+        model,
+        fit["obs"],
+        fit["actions"],
+        fit["returns"],
+        cfg,
+        holdout=(held["obs"], held["returns"]) if held else None,
+        progress=progress,
+    )
     model.save(str(run_dir / "clone.zip"))
     successes = [bool(e["success"]) for e in episodes]
     summary = {
@@ -258,7 +283,12 @@ def clone_pi3(
         "holdout_episodes": n_hold,
         "rule_success_rate": float(np.mean(successes)),
         "rule_failures": [str(e["reason"]) for e in episodes if not bool(e["success"])],
-        "losses_last": {k: v[-1] for k, v in losses.items()},
+        "losses_last": {k: v[-1] for k, v in losses.items() if v},
+        "critic_epoch_kept": (
+            int(np.argmin(losses["critic_holdout"])) + 1
+            if losses["critic_holdout"]
+            else cfg.critic_epochs
+        ),
         "fit": clone_figures(model, fit["obs"], fit["actions"], fit["returns"]),
         "holdout": clone_figures(model, **parts["holdout"]) if "holdout" in parts else None,
         "fit_wall_s": round(time.perf_counter() - t0, 1),

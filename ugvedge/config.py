@@ -523,10 +523,14 @@ class Pi3CloneSettings(BaseModel):
     episodes: int = Field(40, gt=0, description="training-seed episodes driven by the rule")
     seed: int = Field(1, description="episode layouts (train split) and initial weights")
     holdout: float = Field(
-        0.2, ge=0, lt=1, description="share of the episodes kept out of the fit, for its figures"
+        0.2, ge=0, lt=1, description="share of episodes kept out of the fit: figures, critic stop"
     )
     bc_epochs: int = Field(100, gt=0, description="passes of the actor's cross-entropy fit")
-    critic_epochs: int = Field(60, gt=0, description="passes of the critic's fit (actor fixed)")
+    critic_epochs: int = Field(
+        20,
+        gt=0,
+        description="passes of the critic's fit (actor fixed; the held-out best is kept)",
+    )
     batch_size: int = Field(256, gt=0, description="slots per gradient step")
     lr: float = Field(1e-3, gt=0, description="Adam step of both fits")
 

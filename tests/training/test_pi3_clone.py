@@ -42,8 +42,19 @@ def test_fit_follows_a_gain_rule() -> None:
     cfg = Pi3CloneSettings(bc_epochs=40, critic_epochs=20)
     model = build_pi3_model(Phase2Config(), DummyVecEnv([lambda: spaces_only_env("pi3")]))
     before = clone_figures(model, obs, actions, returns)
-    losses = fit_clone(model, obs, actions, returns, cfg, progress=False)
+    hold = slice(0, 500)
+    losses = fit_clone(
+        model, obs, actions, returns, cfg, holdout=(obs[hold], returns[hold]), progress=False
+    )
     after = clone_figures(model, obs, actions, returns)
+    # the critic kept is the epoch of lowest held-out error
+    assert len(losses["critic_holdout"]) == cfg.critic_epochs
+    import torch
+
+    with torch.no_grad():
+        v = model.policy.predict_values(torch.as_tensor(obs[hold])).flatten().numpy()
+    held_mse = float(np.mean((returns[hold] - v) ** 2))
+    assert held_mse == pytest.approx(min(losses["critic_holdout"]), rel=1e-4)
     assert losses["bc"][-1] < losses["bc"][0] and losses["critic"][-1] < losses["critic"][0]
     assert after["front"]["mean_abs_error"] < 0.25 * before["front"]["mean_abs_error"]
     assert after["front"]["corr"] > 0.95
