@@ -50,6 +50,11 @@ def episode_seeds(settings: Settings, cfg: Pi3CloneSettings) -> list[int]:
     return [int(split[int(i)]) for i in idx]
 
 
+def episode_path(run_dir: Path, i: int) -> Path:
+    """Where the clone's i-th episode is kept (its presence means: collected)."""
+    return run_dir / "episodes" / f"ep_{i:03d}.npz"
+
+
 def collect_episode(env: Any, rule: Any, world_seed: int) -> dict[str, np.ndarray]:
     """One KSelect episode with ``rule`` choosing each next k from the gain the edge saw, as
     the edge's strategy would: the s3 observations, the actions (k - 1) and PPO's rewards."""
@@ -98,10 +103,19 @@ def _param_groups(model: Any) -> tuple[list[Any], list[Any]]:
     return actor, critic
 
 
-def _batches(n: int, size: int, rng: np.random.Generator) -> Any:
+def _epoch(opt: Any, n: int, size: int, rng: np.random.Generator, batch_loss: Any) -> float:
+    """One pass over ``n`` slots in shuffled minibatches of ``size``: a gradient step on each
+    ``batch_loss(indices)``; the slot-weighted mean loss."""
     order = rng.permutation(n)
+    tot = 0.0
     for i in range(0, n, size):
-        yield order[i : i + size]
+        b = order[i : i + size]
+        loss = batch_loss(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        tot += loss.item() * len(b)
+    return tot / n
 
 
 def fit_clone(
@@ -128,34 +142,26 @@ def fit_clone(
     ret_t = torch.as_tensor(returns)
     actor, critic = _param_groups(model)
     losses: dict[str, list[float]] = {"bc": [], "critic": [], "critic_holdout": []}
+
+    def bc_loss(b: Any) -> Any:
+        return -model.policy.get_distribution(obs_t[b]).log_prob(act_t[b]).mean()
+
+    def value_loss(o: Any, r: Any) -> Any:
+        return torch.nn.functional.mse_loss(model.policy.predict_values(o).flatten(), r)
+
     opt = torch.optim.Adam(actor, lr=cfg.lr)
     for _ in tqdm(range(cfg.bc_epochs), desc="pi3 clone: actor", disable=not progress):
-        tot, n = 0.0, 0
-        for b in _batches(len(obs), cfg.batch_size, rng):
-            loss = -model.policy.get_distribution(obs_t[b]).log_prob(act_t[b]).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            tot, n = tot + loss.item() * len(b), n + len(b)
-        losses["bc"].append(tot / n)
+        losses["bc"].append(_epoch(opt, len(obs), cfg.batch_size, rng, bc_loss))
     opt = torch.optim.Adam(critic, lr=cfg.lr)
     hold = None if holdout is None else (torch.as_tensor(holdout[0]), torch.as_tensor(holdout[1]))
     best: tuple[float, dict[str, Any]] | None = None
     for _ in tqdm(range(cfg.critic_epochs), desc="pi3 clone: critic", disable=not progress):
-        tot, n = 0.0, 0
-        for b in _batches(len(obs), cfg.batch_size, rng):
-            v = model.policy.predict_values(obs_t[b]).flatten()
-            loss = torch.nn.functional.mse_loss(v, ret_t[b])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            tot, n = tot + loss.item() * len(b), n + len(b)
-        losses["critic"].append(tot / n)
+        losses["critic"].append(
+            _epoch(opt, len(obs), cfg.batch_size, rng, lambda b: value_loss(obs_t[b], ret_t[b]))
+        )
         if hold is not None:
             with torch.no_grad():
-                h = torch.nn.functional.mse_loss(
-                    model.policy.predict_values(hold[0]).flatten(), hold[1]
-                ).item()
+                h = value_loss(*hold).item()
             losses["critic_holdout"].append(h)
             if best is None or h < best[0]:
                 best = (h, {k: v.clone() for k, v in model.policy.state_dict().items()})
@@ -204,10 +210,11 @@ def clone_pi3(
     cfg: Pi3CloneSettings,
     phase2: Phase2Config,
     *,
+    command: str = "",
     progress: bool = True,
 ) -> dict[str, Any]:
     """Collect (or resume) the rule's episodes, fit pi3, save ``run_dir/clone.zip``; returns
-    the summary (also ``run_dir/summary.json``)."""
+    the summary (also ``run_dir/summary.json``, with ``command``: what made it)."""
     import torch
     from tqdm import tqdm
 
@@ -221,8 +228,7 @@ def clone_pi3(
     if getattr(rule, "needs_pi3", False):
         raise ValueError(f"rule {cfg.rule!r} reads pi3; clone a rule-based strategy")
     run_dir = Path(run_dir)
-    ep_dir = run_dir / "episodes"
-    ep_dir.mkdir(parents=True, exist_ok=True)
+    episode_path(run_dir, 0).parent.mkdir(parents=True, exist_ok=True)
     plan_path = run_dir / "plan.json"
     plan = {"rule": cfg.rule, "seed": cfg.seed, "episodes": cfg.episodes}
     plan |= {"w6": phase2.w6, "w7": phase2.w7, "gamma": phase2.gamma, "shaping": phase2.shaping}
@@ -234,18 +240,18 @@ def clone_pi3(
     plan_path.write_text(json.dumps(plan, indent=2))
     seeds = episode_seeds(settings, cfg)
     t0 = time.perf_counter()
-    todo = [i for i in range(len(seeds)) if not (ep_dir / f"ep_{i:03d}.npz").exists()]
+    todo = [i for i in range(len(seeds)) if not episode_path(run_dir, i).exists()]
     if todo:
         env = _env_fn(settings.model_dump_json(), phase2, 0)()
         try:
             for i in tqdm(todo, desc=f"pi3 clone: {cfg.rule} episodes", disable=not progress):
                 data = collect_episode(env, rule, seeds[i])
-                tmp = ep_dir / f"ep_{i:03d}.tmp.npz"
+                tmp = episode_path(run_dir, i).with_suffix(".tmp.npz")
                 np.savez(tmp, **data)
-                tmp.replace(ep_dir / f"ep_{i:03d}.npz")
+                tmp.replace(episode_path(run_dir, i))
         finally:
             env.close()
-    episodes = [dict(np.load(ep_dir / f"ep_{i:03d}.npz")) for i in range(len(seeds))]
+    episodes = [dict(np.load(episode_path(run_dir, i))) for i in range(len(seeds))]
     n_hold = int(round(cfg.holdout * len(episodes)))
     if len(episodes) - n_hold < 1:
         raise ValueError(f"{len(episodes)} episodes leave none to fit with holdout {cfg.holdout}")
@@ -293,6 +299,7 @@ def clone_pi3(
         "holdout": clone_figures(model, **parts["holdout"]) if "holdout" in parts else None,
         "fit_wall_s": round(time.perf_counter() - t0, 1),
         "clone": str(run_dir / "clone.zip"),
+        "command": command,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

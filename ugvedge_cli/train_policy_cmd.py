@@ -252,11 +252,9 @@ def train_pi3_clone_cmd(
         settings.phase2, pi1_path=p1, pi2_path=p2, untrained=untrained
     )
     try:
-        out = clone_pi3(settings, run_dir, settings.pi3_clone, phase2)
+        out = clone_pi3(settings, run_dir, settings.pi3_clone, phase2, command=_command_line())
     except (StrategyError, RuntimeError, ValueError) as exc:
         fail(str(exc))
-    out["command"] = _command_line()
-    (run_dir / "summary.json").write_text(json.dumps(out, indent=2))
     h = out["holdout"] or out["fit"]
     typer.echo(
         f"pi3 clone of {out['plan']['rule']}: {out['episodes']} episodes "
