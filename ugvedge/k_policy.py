@@ -90,8 +90,11 @@ class SmoothKPolicy(ActorCriticPolicy):
         if not deterministic:
             return super()._predict(observation, deterministic=False)
         features = self.extract_features(observation, self.pi_features_extractor)
-        logits = self.action_net(self.mlp_extractor.forward_actor(features))
-        return median_k_index(logits, self.action_net.dims, self.action_net.n)
+        head = self.action_net
+        if not isinstance(features, torch.Tensor) or not isinstance(head, SmoothLogits):
+            raise TypeError("SmoothKPolicy needs one actor feature tensor and a SmoothLogits head")
+        logits = head(self.mlp_extractor.forward_actor(features))
+        return median_k_index(logits, head.dims, head.n)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,7 @@ def paired_bootstrap_slope(
     n_boot: int = 10_000,
     seed: int = 0,
     level: float = 0.95,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Least-squares slope of the per-setting means of ``y`` against ``x``, with a paired
     bootstrap interval and two-sided p value.
 
