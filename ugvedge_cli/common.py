@@ -82,3 +82,18 @@ def exit_cleanly_on_sigterm(ctx: typer.Context) -> None:
         return
     previous = signal.signal(signal.SIGTERM, _sigterm_exit)
     ctx.call_on_close(lambda: signal.signal(signal.SIGTERM, previous))
+
+
+def frozen_control_paths(
+    settings: Settings, pi1: str | None, pi2: str | None, who: str
+) -> tuple[str, str]:
+    """The pi1/pi2 zips a pi3 run freezes: the ones given, else the registered ones (a clear
+    CLI error naming ``who`` when none is registered)."""
+    from ugvedge.artifacts import ArtifactError, ArtifactStore
+
+    store = ArtifactStore(settings.paths.models_dir)
+    names = settings.edge.policy_artifacts
+    try:
+        return pi1 or str(store.path(names["pi1"])), pi2 or str(store.path(names["pi2"]))
+    except ArtifactError as exc:
+        fail(f"{who} needs pi1/pi2: {exc} (run `ugvedge train phase1` or pass --pi1/--pi2)")

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from ugvedge_cli.common import fail, settings_from, write_json
+from ugvedge_cli.common import fail, frozen_control_paths, settings_from, write_json
 
 
 def _weight_pairs(text: str) -> tuple[tuple[float, float], ...]:
@@ -75,15 +75,9 @@ def sweep_command(
         trend_markdown,
         trend_vs_w7,
     )
-    from ugvedge.artifacts import ArtifactError, ArtifactStore
 
     s = settings_from(ctx)
-    store = ArtifactStore(s.paths.models_dir)
-    try:
-        p1 = pi1 or str(store.path(s.edge.policy_artifacts["pi1"]))
-        p2 = pi2 or str(store.path(s.edge.policy_artifacts["pi2"]))
-    except ArtifactError as exc:
-        fail(f"the sweep needs pi1/pi2: {exc}")
+    p1, p2 = frozen_control_paths(s, pi1, pi2, "the sweep")
     over: dict[str, object] = {"pi1_path": p1, "pi2_path": p2, "init_from": init_from or ""}
     if steps is not None:
         over["total_steps"] = steps

@@ -23,7 +23,7 @@ from typing import Annotated, Any
 import typer
 
 from ugvedge.config import Phase1Settings, Phase2Settings, Pi3CloneSettings
-from ugvedge_cli.common import fail, settings_from, write_json
+from ugvedge_cli.common import fail, frozen_control_paths, settings_from, write_json
 from ugvedge_cli.settings_flags import settings_flags
 from ugvedge_cli.train_cmd import _command_line, app
 
@@ -137,21 +137,6 @@ def train_phase1_cmd(
     write_json(out, json_path)
 
 
-def _frozen_control_paths(
-    settings: Any, pi1: str | None, pi2: str | None, who: str
-) -> tuple[str, str]:
-    """The pi1/pi2 zips a pi3 run freezes: the ones given, else the registered ones (a clear
-    CLI error naming ``who`` when none is registered)."""
-    from ugvedge.artifacts import ArtifactError, ArtifactStore
-
-    store = ArtifactStore(settings.paths.models_dir)
-    names = settings.edge.policy_artifacts
-    try:
-        return pi1 or str(store.path(names["pi1"])), pi2 or str(store.path(names["pi2"]))
-    except ArtifactError as exc:
-        fail(f"{who} needs pi1/pi2: {exc} (run `ugvedge train phase1` or pass --pi1/--pi2)")
-
-
 def run_phase2(
     ctx: typer.Context,
     settings: Any,
@@ -166,7 +151,7 @@ def run_phase2(
 ) -> dict[str, Any]:
     from training.phase2 import Phase2Config, train_phase2
 
-    p1, p2 = _frozen_control_paths(settings, pi1, pi2, "phase 2")
+    p1, p2 = frozen_control_paths(settings, pi1, pi2, "phase 2")
     p = settings.phase2
     cfg = Phase2Config.from_settings(
         p, pi1_path=p1, pi2_path=p2, untrained=untrained, init_from=init_from or ""
@@ -247,7 +232,7 @@ def train_pi3_clone_cmd(
     from training.pi3_clone import clone_pi3
 
     settings = settings_from(ctx, **settings_overrides)
-    p1, p2 = _frozen_control_paths(settings, pi1, pi2, "pi3-clone")
+    p1, p2 = frozen_control_paths(settings, pi1, pi2, "pi3-clone")
     phase2 = Phase2Config.from_settings(
         settings.phase2, pi1_path=p1, pi2_path=p2, untrained=untrained
     )
